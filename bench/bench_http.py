@@ -6,7 +6,12 @@ an in-process onnxruntime session with the same thread settings:
 
 1. latency at concurrency 1: ``POST /predict`` (JSON, six base64 JPEGs: decode + crop/resize + run +
    answer) vs ``session.run`` on the already-decoded frames, interleaved A B A B with a matmul
-   reference per round (``bench.common.interleave``);
+   reference per round (``bench.common.interleave``). Two request bodies: six frames of the built-in
+   world (the ``vanp-data request`` file a robot's camera resembles, ~4 KB per JPEG) and six JPEGs
+   of uniform noise (the entropy decoder's worst case, ~16 KB each). Two clients: the standard
+   library's ``http.client`` on a keep-alive connection sending the pre-encoded body (the service's
+   own overhead, as load generators such as wrk or perf_analyzer measure it) and ``httpx`` with
+   ``json=body`` (the project's robot-side client, its JSON encoding included);
 2. concurrency 16: bursts of requests against three servers, interleaved burst by burst: the default
    (max batch 8 with warm-up autotuning, 2 ms wait), batching forced to 8 (autotune off), and no
    batching (max batch 1); throughput, p50/p99, and the worst ``/healthz`` latency during the bursts
@@ -20,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import http.client
 import io
 import json
 import os
@@ -75,8 +81,44 @@ def resnet50_artifact() -> Path:
     return out
 
 
+def world_request(contract: Any) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
+    """A /predict body made by ``vanp-data request``'s function from a one-world dataset (rendered once, cached)."""
+    from service.images import decode_frames
+    from training.dataset.request import build_request
+
+    data = CACHE / "world-request-dataset"
+    if not (data / "manifest.json").is_file():
+        from training.world.synth import synthesize
+
+        CACHE.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=".world-", dir=CACHE))
+        synthesize(tmp / "d", 1, 40, 7, workers=1, progress=False)
+        os.replace(tmp / "d", data)
+        tmp.rmdir()
+    body, jpegs = build_request(data, split="all", step=10)
+    frames = decode_frames(jpegs, contract)[None]  # (1, τP, H, W, 3)
+    goal = np.asarray([[body["goal"]["distance"], body["goal"]["bearing"]]], np.float32)  # type: ignore[index]
+    return body, frames, goal
+
+
+def _stdlib_poster(url: str, raw: bytes) -> Any:
+    """POST /predict with a pre-encoded body on one keep-alive ``http.client`` connection."""
+    host, port = url.removeprefix("http://").rsplit(":", 1)
+    conn = http.client.HTTPConnection(host, int(port), timeout=120)
+    headers = {"Content-Type": "application/json"}
+
+    def post() -> None:
+        conn.request("POST", "/predict", body=raw, headers=headers)
+        resp = conn.getresponse()
+        data = resp.read()
+        if resp.status != 200:
+            raise RuntimeError(f"HTTP {resp.status}: {data[:200]!r}")
+
+    return post
+
+
 def _request(contract: Any, seed: int) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
-    """A /predict body of six 98x126 JPEGs and the decoded frames the server will see."""
+    """A /predict body of six 98x126 JPEGs of uniform noise and the decoded frames the server will see."""
     from PIL import Image
 
     from service.images import decode_frames
@@ -157,7 +199,8 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
     so.inter_op_num_threads = 1
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     sess = ort.InferenceSession(str(artifact / "policy.onnx"), so, providers=["CPUExecutionProvider"])
-    body, frames, goal = _request(engine.contract, 0)
+    inputs = {"world": world_request(engine.contract), "noise": _request(engine.contract, 0)}
+    body = inputs["world"][0]  # the concurrency bursts send world frames
     heavy = "resnet" in name
     env = {"VANP_INTRA_OP_THREADS": str(THREADS), "VANP_LOG_LEVEL": "warning"}
     logs = Path(tempfile.mkdtemp(prefix=f"bench-http-{name.split()[0]}-"))
@@ -170,36 +213,46 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
     batched = servers["auto"]
     try:
         client = httpx.Client(base_url=batched.url, timeout=120.0)
-        feeds = {"frames": frames, "goal": goal}
         rounds = (15 if heavy else 60) if quick else (40 if heavy else 300)
-        raw = json.dumps(body).encode()
+        variants: dict[str, Any] = {}
+        for kind, (b, frames, goal) in inputs.items():
+            raw = json.dumps(b).encode()
+            feeds = {"frames": frames, "goal": goal}
 
-        def decode_and_run() -> None:  # the service's own work without HTTP: parse + JPEG decode + run + answer
-            inputs = parse_predict_json(raw, engine.contract)
-            out = sess.run(["actions"], {"frames": inputs.frames[None], "goal": inputs.goal[None]})[0]
-            engine.answer(out[0])
+            def decode_and_run(raw: bytes = raw) -> None:  # the service's own work without HTTP
+                parsed = parse_predict_json(raw, engine.contract)
+                out = sess.run(["actions"], {"frames": parsed.frames[None], "goal": parsed.goal[None]})[0]
+                engine.answer(out[0])
 
-        times = interleave({
-            "direct": lambda: sess.run(["actions"], feeds),
-            "decode+run": decode_and_run,
-            "http": lambda: client.post("/predict", json=body).raise_for_status(),
-        }, rounds=rounds, warmup=3)
-        # The served answer equals the direct run (same inputs, same graph).
-        ans = client.post("/predict", json=body).json()
-        direct = engine.answer(sess.run(["actions"], feeds)[0][0])
-        assert np.allclose(ans["linear"], direct["linear"], atol=1e-4), "HTTP answer differs from session.run"
+            variants[f"{kind} decode+run"] = decode_and_run
+            variants[f"{kind} http stdlib"] = _stdlib_poster(batched.url, raw)
+            if kind == "world":  # one direct run per round serves both bodies: same graph, same shapes
+                variants["direct"] = lambda feeds=feeds: sess.run(["actions"], feeds)
+            variants[f"{kind} http httpx"] = lambda b=b: client.post("/predict", json=b).raise_for_status()
+            # The served answer equals the direct run (same inputs, same graph).
+            ans = client.post("/predict", json=b).json()
+            direct = engine.answer(sess.run(["actions"], feeds)[0][0])
+            assert np.allclose(ans["linear"], direct["linear"], atol=1e-4), "HTTP answer differs from session.run"
+        # Shuffled every round: a server left idle longer answers slower on these VMs, and a fixed order
+        # would hand that cost to whichever variant follows the longest in-process work. The untimed
+        # settle run absorbs the caches the round's matmul evicted (~0.5 ms on the next call).
+        settle_feeds = {"frames": inputs["world"][1], "goal": inputs["world"][2]}
+        times = interleave(variants, rounds=rounds, warmup=3, shuffle_seed=0,
+                           settle=lambda: sess.run(["actions"], settle_feeds))
         client.close()
-        d50, h50 = median(times["direct"]), median(times["http"])
-        d99, h99 = percentile(times["direct"], 99), percentile(times["http"], 99)
-        latency = {
-            "rounds": rounds,
-            "direct_p50_ms": d50 * 1e3, "direct_p99_ms": d99 * 1e3,
-            "http_p50_ms": h50 * 1e3, "http_p99_ms": h99 * 1e3,
-            "decode_run_p50_ms": median(times["decode+run"]) * 1e3,
-            "http_stack_p50_ms": (h50 - median(times["decode+run"])) * 1e3,
-            "overhead_p50_ms": (h50 - d50) * 1e3, "overhead_p50_pct": 100 * (h50 - d50) / d50,
-            "matmul_ms": median(times["matmul"]) * 1e3,
-        }
+        latency: dict[str, Any] = {"rounds": rounds, "matmul_ms": median(times["matmul"]) * 1e3}
+        for kind, (b, _, _) in inputs.items():
+            d50, d99 = median(times["direct"]), percentile(times["direct"], 99)
+            dr50 = median(times[f"{kind} decode+run"])
+            row: dict[str, Any] = {"body_bytes": len(json.dumps(b)), "direct_p50_ms": d50 * 1e3,
+                                   "direct_p99_ms": d99 * 1e3, "decode_run_p50_ms": dr50 * 1e3}
+            for cl in ("stdlib", "httpx"):
+                t = times[f"{kind} http {cl}"]
+                h50 = median(t)
+                row[cl] = {"http_p50_ms": h50 * 1e3, "http_p99_ms": percentile(t, 99) * 1e3,
+                           "overhead_p50_ms": (h50 - d50) * 1e3, "overhead_p50_pct": 100 * (h50 - d50) / d50,
+                           "http_stack_p50_ms": (h50 - dr50) * 1e3}
+            latency[kind] = row
         # Concurrency 16, bursts interleaved between the two servers.
         n = (24 if heavy else 48) if quick else (48 if heavy else 160)
         bursts = (2 if heavy else 4) if quick else (4 if heavy else 8)
@@ -249,12 +302,16 @@ def run(quick: bool) -> dict[str, Any]:
         result["models"][name] = bench_model(name, path, quick)
     rows, crows = [], []
     for name, r in result["models"].items():
-        lat = r["latency"]
-        rows.append({"model": name, "direct p50 ms": lat["direct_p50_ms"], "HTTP p50 ms": lat["http_p50_ms"],
-                     "direct p99 ms": lat["direct_p99_ms"], "HTTP p99 ms": lat["http_p99_ms"],
-                     "overhead p50 ms": lat["overhead_p50_ms"], "overhead %": lat["overhead_p50_pct"],
-                     "decode+run p50 ms": lat["decode_run_p50_ms"], "HTTP stack p50 ms": lat["http_stack_p50_ms"],
-                     "RSS MiB": r["rss_mib"]["auto"]["VmRSS"], "peak RSS MiB": r["rss_mib"]["auto"]["VmHWM"]})
+        for kind in ("world", "noise"):
+            lat = r["latency"][kind]
+            for cl in ("stdlib", "httpx"):
+                h = lat[cl]
+                rows.append({"model": name, "frames": kind, "client": cl, "direct p50 ms": lat["direct_p50_ms"],
+                             "HTTP p50 ms": h["http_p50_ms"], "direct p99 ms": lat["direct_p99_ms"],
+                             "HTTP p99 ms": h["http_p99_ms"], "overhead p50 ms": h["overhead_p50_ms"],
+                             "overhead %": h["overhead_p50_pct"], "decode+run p50 ms": lat["decode_run_p50_ms"],
+                             "HTTP stack p50 ms": h["http_stack_p50_ms"],
+                             "RSS MiB": r["rss_mib"]["auto"]["VmRSS"], "peak RSS MiB": r["rss_mib"]["auto"]["VmHWM"]})
         c = r["concurrency16"]
         labels = {"auto": "max_batch 8, autotuned (default)", "forced": "max_batch 8, forced", "single": "max_batch 1"}
         for key, label in labels.items():

@@ -8,6 +8,7 @@ machine's speed at that moment) and reports medians and ratios, never single tim
 from __future__ import annotations
 
 import json
+import random
 import statistics
 import time
 from collections.abc import Callable
@@ -34,19 +35,32 @@ def matmul_gflops(n: int = 1024, reps: int = 3) -> float:
     return 2.0 * n**3 * reps / matmul_seconds(n, reps) / 1e9
 
 
-def interleave(variants: dict[str, Callable[[], Any]], rounds: int = 10, warmup: int = 2) -> dict[str, list[float]]:
-    """Run each variant once per round, in a fixed order, plus the matmul reference; seconds per call.
+def interleave(
+    variants: dict[str, Callable[[], Any]], rounds: int = 10, warmup: int = 2, *, shuffle_seed: int | None = None,
+    settle: Callable[[], Any] | None = None,
+) -> dict[str, list[float]]:
+    """Run each variant once per round, plus the matmul reference; seconds per call.
 
+    The order is fixed, or shuffled every round when ``shuffle_seed`` is given (so that what runs
+    after what, e.g. a server left idle for longer, averages out instead of favouring one variant).
+    ``settle`` runs untimed right after each round's matmul, whose 4 MB matrices evict the caches.
     Returns ``{name: [seconds per round]}`` with an extra ``"matmul"`` entry.
     """
     for _ in range(warmup):
         for fn in variants.values():
             fn()
+    rng = random.Random(shuffle_seed)
+    names = list(variants)
     out: dict[str, list[float]] = {name: [] for name in variants}
     out["matmul"] = []
     for _ in range(rounds):
         out["matmul"].append(matmul_seconds())
-        for name, fn in variants.items():
+        if settle is not None:
+            settle()
+        if shuffle_seed is not None:
+            rng.shuffle(names)
+        for name in names:
+            fn = variants[name]
             t = time.perf_counter()
             fn()
             out[name].append(time.perf_counter() - t)

@@ -7,6 +7,12 @@ previous batch had company, or more requests are queued): a lone request at low 
 instead of paying ``max_wait_s``. With ``max_wait_s = 0`` a worker takes whatever is already queued
 and never waits (Triton's default). HTTP awaits the futures with ``asyncio.wrap_future``;
 the Zenoh node can block on them from its own threads.
+
+A thread that has just decoded a request may run it itself (:meth:`MicroBatcher.run_if_idle`) when
+nothing is queued and a run slot is free: the request then costs no hand-off to a worker and back,
+and batches form only from what queues up while a run is in progress (the batch size then follows
+the load). Worker batches and such direct runs share ``workers`` run slots, so no more runs overlap
+than with workers alone.
 """
 
 from __future__ import annotations
@@ -125,6 +131,7 @@ class MicroBatcher:
         ]
         self._closed = False
         self._busy = False  # the last batch had company: traffic is high enough to wait for more
+        self._slots = threading.BoundedSemaphore(workers)  # one per concurrent run (worker batch or direct)
         for t in self._threads:
             t.start()
 
@@ -139,6 +146,24 @@ class MicroBatcher:
         if self.metrics is not None:
             self.metrics.queue_depth.set(self._queue.qsize())
         return fut
+
+    def run_if_idle(self, frames: np.ndarray, goal: np.ndarray) -> BatchResult | None:
+        """Run one sample in the caller's thread if nothing is queued and a run slot is free, else None.
+
+        None means "submit it": a run is in progress (requests that arrive meanwhile batch up behind it)
+        or others are already waiting. Inference errors propagate to the caller as through the future.
+        """
+        if self._closed or not self._queue.empty():
+            return None
+        if not self._slots.acquire(blocking=False):
+            return None
+        item = _Item(frames, goal, Future(), time.perf_counter())
+        item.future.set_running_or_notify_cancel()
+        try:
+            self._run([item])
+        finally:
+            self._slots.release()
+        return item.future.result()
 
     def close(self, timeout: float = 10.0) -> None:
         """Finish queued work, then stop the workers."""
@@ -175,12 +200,14 @@ class MicroBatcher:
             if first is _STOP:
                 return
             assert isinstance(first, _Item)
-            batch, stop = self._gather(first)
-            self._busy = len(batch) > 1
-            # Requests whose caller gave up (client disconnected) are dropped before running.
-            batch = [it for it in batch if it.future.set_running_or_notify_cancel()]
-            if batch:
-                self._run(batch)
+            # The slot first: requests that arrive while a direct run finishes join this batch.
+            with self._slots:
+                batch, stop = self._gather(first)
+                self._busy = len(batch) > 1
+                # Requests whose caller gave up (client disconnected) are dropped before running.
+                batch = [it for it in batch if it.future.set_running_or_notify_cancel()]
+                if batch:
+                    self._run(batch)
             if stop:
                 return
 

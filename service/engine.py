@@ -329,12 +329,14 @@ class Engine:
             raise ValueError(f"actions must be ({horizon}, 2), got {a.shape}")
         vel = self.velocities(a)  # (τF, 2) m/s, rad/s
         waypoints = integrate_unicycle(vel, self.contract.dt)  # (τF, 3) x, y, yaw
-        # 6 decimals: below float32's resolution at these magnitudes, and readable JSON.
+        # 6 decimals: below float32's resolution at these magnitudes, and readable JSON. Rounded in
+        # float64 so each value prints as its short decimal, not float32's 17-digit expansion.
+        vel64 = np.round(vel.astype(np.float64), 6)  # (τF, 2)
         return {
-            "linear": [round(float(v), 6) for v in vel[:, 0]],
-            "angular": [round(float(w), 6) for w in vel[:, 1]],
+            "linear": vel64[:, 0].tolist(),
+            "angular": vel64[:, 1].tolist(),
             "dt": float(self.contract.dt),
-            "waypoints": [[round(float(x), 6) for x in row] for row in waypoints],
+            "waypoints": np.round(np.asarray(waypoints, np.float64), 6).tolist(),  # (τF, 3)
             "model": self.model_info.to_dict(),
             "request_id": request_id,
             "timing_ms": timing_ms,

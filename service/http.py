@@ -312,7 +312,7 @@ def create_app(
     app.add_middleware(_LimitAndObserve, state=state)
     _install_error_handlers(app)
 
-    def require_token(request: Request) -> None:
+    async def require_token(request: Request) -> None:  # async: a sync dependency costs a thread hop
         token = settings.token
         if token is None:
             return
@@ -388,21 +388,22 @@ def create_app(
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         try:
             if ctype == "multipart/form-data":
-                inputs = await _parse_multipart(request, eng.contract, settings, state.decode_limiter)
+                parse = await _read_multipart(request, eng.contract, settings)
             elif ctype in ("", "application/json") or ctype.endswith("+json"):
-                body = await request.body()
-                parse = functools.partial(parse_predict_json, body, eng.contract,
+                parse = functools.partial(parse_predict_json, await request.body(), eng.contract,
                                           max_pixels=settings.max_image_pixels,
                                           max_image_bytes=settings.max_image_bytes)
-                inputs = await anyio.to_thread.run_sync(parse, limiter=state.decode_limiter)
             else:
                 raise ApiError(415, f"Content-Type {ctype!r} is not accepted; send application/json "
                                     "or multipart/form-data")
+            # One thread hop for decoding, and for inference too when the batcher is idle.
+            inputs, t1, result = await anyio.to_thread.run_sync(
+                functools.partial(_decode_then_run_if_idle, parse, batcher), limiter=state.decode_limiter)
         except InputError as exc:
             state.metrics.input_errors.labels(field=exc.field.split("[")[0].split(".")[0]).inc()
             raise
-        t1 = time.perf_counter()
-        result = await _infer(batcher, inputs.frames, inputs.goal)
+        if result is None:
+            result = await _infer(batcher, inputs.frames, inputs.goal)
         t2 = time.perf_counter()
         timing = {
             "decode": round((t1 - t0) * 1e3, 3),
@@ -510,9 +511,11 @@ async def _infer(batcher: MicroBatcher, frames: np.ndarray, goal: np.ndarray) ->
     return await asyncio.wrap_future(fut)
 
 
-async def _parse_multipart(request: Request, contract: Contract, settings: Settings,
-                           limiter: CapacityLimiter) -> PredictInputs:
-    """multipart/form-data: ``frames`` x τP files (oldest first), ``distance``, ``bearing``, optional ``request_id``."""
+async def _read_multipart(request: Request, contract: Contract, settings: Settings) -> Callable[[], PredictInputs]:
+    """multipart/form-data: ``frames`` x τP files (oldest first), ``distance``, ``bearing``, optional ``request_id``.
+
+    Reads and checks the form on the event loop; returns the (CPU-bound) image decoding for a worker thread.
+    """
     n = contract.input.n_frames
     try:
         form = await request.form(max_files=n + 1, max_fields=8, max_part_size=64 * 1024)
@@ -546,9 +549,22 @@ async def _parse_multipart(request: Request, contract: Contract, settings: Setti
         goal = validate_goal(form["distance"], form["bearing"], contract, field="goal")
     finally:
         await form.close()
-    decode = functools.partial(decode_frames, raw, contract, max_pixels=settings.max_image_pixels)
-    frames = await anyio.to_thread.run_sync(decode, limiter=limiter)
-    return PredictInputs(frames=frames, goal=goal, request_id=request_id if isinstance(request_id, str) else None)
+    rid = request_id if isinstance(request_id, str) else None
+
+    def decode() -> PredictInputs:
+        frames = decode_frames(raw, contract, max_pixels=settings.max_image_pixels)
+        return PredictInputs(frames=frames, goal=goal, request_id=rid)
+
+    return decode
+
+
+def _decode_then_run_if_idle(
+    parse: Callable[[], PredictInputs], batcher: MicroBatcher
+) -> tuple[PredictInputs, float, BatchResult | None]:
+    """In a worker thread: decode, then run at once if the batcher is idle -> (inputs, decoded at, result or None)."""
+    inputs = parse()
+    decoded = time.perf_counter()
+    return inputs, decoded, batcher.run_if_idle(inputs.frames, inputs.goal)
 
 
 def _parse_oip(body: bytes, contract: Contract) -> tuple[str | None, np.ndarray, np.ndarray, list[str]]:

@@ -2,7 +2,10 @@
 
 Decoding is defensive because the bytes come from the network: the declared size is checked
 against a pixel limit *before* any pixel is decoded (decompression bombs), truncated files are
-errors rather than grey padding, and only JPEG and PNG are accepted. Geometry (centre-crop,
+errors rather than grey padding, and only JPEG and PNG are accepted. Baseline colour and grey JPEGs
+(what cameras send) go through simplejpeg, libjpeg-turbo with Pillow's own decoding settings (exact
+DCT, fancy upsampling) and about a third of Pillow's per-image cost on 98x126 frames; anything it
+refuses or warns about (CMYK, corrupt or truncated data) falls back to Pillow, which decides. Geometry (centre-crop,
 antialiased bilinear resize, RGB conversion) is the contract's own ``crop_resize``, the same
 function the dataset writer uses, so a served frame matches a training frame bit for bit.
 """
@@ -16,11 +19,19 @@ from collections.abc import Sequence
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+try:  # optional: the serve extra installs it; without it every image takes the Pillow path
+    import simplejpeg
+except ImportError:  # pragma: no cover - exercised only on installs without the wheel
+    simplejpeg = None
+
 from export.contract import Contract, ContractError, crop_resize
 
 #: Formats accepted on the wire (PIL format names).
 ACCEPTED_FORMATS = ("JPEG", "PNG")
 DEFAULT_MAX_PIXELS = 16_000_000
+_JPEG_MAGIC = b"\xff\xd8\xff"
+#: JPEG colour spaces simplejpeg decodes exactly as Pillow does (others, e.g. CMYK/YCCK, take Pillow's path).
+_FAST_JPEG_SPACES = {"YCbCr": "RGB", "RGB": "RGB", "Gray": "GRAY"}
 
 
 class InputError(ValueError):
@@ -53,17 +64,51 @@ def _to_array(img: Image.Image) -> np.ndarray:
     return np.asarray(img.convert("RGB"))  # P, CMYK (JPEG), YCbCr, 1 ...
 
 
+def _too_many_pixels(field: str, w: int, h: int, max_pixels: int) -> InputError:
+    return InputError(field, f"image is {w}x{h} = {w * h} pixels, above the limit of {max_pixels} (decompression bomb?)")
+
+
+def _decode_jpeg_fast(data: bytes, *, field: str, max_pixels: int) -> np.ndarray | None:
+    """A JPEG -> uint8 (H, W, 3) or (H, W) via simplejpeg, or None when Pillow should decide instead."""
+    if simplejpeg is None or data[:3] != _JPEG_MAGIC:
+        return None
+    try:
+        h, w, space, _subsampling = simplejpeg.decode_jpeg_header(data)
+    except ValueError:
+        return None  # a header libjpeg cannot read: Pillow's error message names the problem
+    target = _FAST_JPEG_SPACES.get(space)
+    if target is None:
+        return None
+    if w < 1 or h < 1:
+        return None
+    if w * h > max_pixels:  # from the header, before a single pixel is decoded
+        raise _too_many_pixels(field, w, h, max_pixels)
+    try:
+        # strict: libjpeg's warnings (truncated or corrupt data) raise instead of padding with grey.
+        arr = simplejpeg.decode_jpeg(data, colorspace=target, fastdct=False, fastupsample=False, strict=True)
+    except ValueError:
+        return None
+    return arr[..., 0] if target == "GRAY" else arr  # (H, W, 1) -> (H, W)
+
+
 def decode_image(data: bytes, height: int, width: int, *, field: str, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
     """One JPEG/PNG -> (height, width, 3) uint8 via the contract's crop/resize; raises InputError naming ``field``."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise InputError(field, f"expected image bytes, got {type(data).__name__}")
     if len(data) == 0:
         raise InputError(field, "empty image (0 bytes); expected a JPEG or PNG file")
+    data = bytes(data)
+    fast = _decode_jpeg_fast(data, field=field, max_pixels=max_pixels)
+    if fast is not None:
+        try:
+            return crop_resize(fast, height, width)
+        except ContractError as exc:
+            raise InputError(field, str(exc)) from None
     try:
         with warnings.catch_warnings():
             # PIL warns (and above 2x errors) on huge images; our own limit below is the policy.
             warnings.simplefilter("error", Image.DecompressionBombWarning)
-            img = Image.open(io.BytesIO(bytes(data)))
+            img = Image.open(io.BytesIO(data))
     except (UnidentifiedImageError, Image.DecompressionBombWarning, Image.DecompressionBombError) as exc:
         if isinstance(exc, UnidentifiedImageError):
             raise InputError(field, "not a decodable image; expected a JPEG or PNG file") from None
@@ -77,9 +122,7 @@ def decode_image(data: bytes, height: int, width: int, *, field: str, max_pixels
         if w < 1 or h < 1:
             raise InputError(field, f"image has no pixels ({w}x{h})")
         if w * h > max_pixels:
-            raise InputError(
-                field, f"image is {w}x{h} = {w * h} pixels, above the limit of {max_pixels} (decompression bomb?)"
-            )
+            raise _too_many_pixels(field, w, h, max_pixels)
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("error", Image.DecompressionBombWarning)

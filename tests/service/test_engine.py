@@ -230,3 +230,58 @@ def _bomb_png(width: int, height: int) -> bytes:
     raw = zlib.compress(b"\x00" * (width + 1) * 64, 9)  # only the first rows: the header is what matters
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", raw) + chunk(b"IEND", b"")
+
+
+def _pillow_decode(data: bytes, h: int, w: int) -> np.ndarray:
+    """The reference path: Pillow's decoder (what the dataset writer and the training loader use)."""
+    with Image.open(io.BytesIO(data)) as img:
+        img.load()
+        arr = np.asarray(img.convert("RGB") if img.mode not in ("L", "RGB") else img)
+    return crop_resize(arr, h, w)
+
+
+@pytest.mark.parametrize(
+    ("mode", "save"),
+    [
+        ("RGB", {"quality": 90}),  # 4:2:0, Pillow's default
+        ("RGB", {"quality": 95, "subsampling": 0}),  # 4:4:4
+        ("RGB", {"quality": 80, "subsampling": 1}),  # 4:2:2
+        ("RGB", {"quality": 85, "progressive": True}),
+        ("L", {"quality": 90}),
+        ("CMYK", {"quality": 90}),  # not a fast-path colour space: Pillow decides
+    ],
+)
+def test_fast_jpeg_path_equals_pillow(mode: str, save: dict[str, object]) -> None:
+    """simplejpeg (when installed) decodes camera JPEGs bit for bit as Pillow does, at any size."""
+    from service import images
+
+    rng = np.random.default_rng(1)
+    contract = Contract()
+    h, w = contract.input.height, contract.input.width
+    smooth = np.cumsum(rng.integers(-3, 4, (240, 320, 3)), axis=1).clip(0, 255).astype(np.uint8)
+    img = Image.fromarray(smooth).convert(mode)
+    buf = io.BytesIO()
+    img.save(buf, format="JPEG", **save)
+    data = buf.getvalue()
+    got = decode_image(data, h, w, field="f")
+    np.testing.assert_array_equal(got, _pillow_decode(data, h, w))
+    fast = images._decode_jpeg_fast(data, field="f", max_pixels=10**8)
+    if images.simplejpeg is not None:
+        assert (fast is None) == (mode == "CMYK")  # the fast path really ran for camera colour spaces
+
+
+def test_fast_jpeg_path_refuses_bombs_and_truncation_like_pillow() -> None:
+    from service import images
+
+    contract = Contract()
+    h, w = contract.input.height, contract.input.width
+    big = _encode(np.full((1200, 1600, 3), 90, np.uint8), "JPEG")
+    with pytest.raises(InputError, match=r"1600x1200 = 1920000 pixels, above the limit of 1000000") as info:
+        decode_image(big, h, w, field="frames[2]", max_pixels=1_000_000)
+    assert info.value.field == "frames[2]"
+    rng = np.random.default_rng(2)
+    jpeg = _encode(rng.integers(0, 255, (200, 300, 3), dtype=np.uint8), "JPEG")
+    if images.simplejpeg is not None:
+        assert images._decode_jpeg_fast(jpeg[: len(jpeg) // 2], field="f", max_pixels=10**8) is None
+    with pytest.raises(InputError, match="corrupt or truncated"):
+        decode_image(jpeg[: len(jpeg) // 2], h, w, field="f")

@@ -118,3 +118,58 @@ def test_engine_tunes_within_its_limit(engine: Engine) -> None:
     choice, seconds = engine.tune_batch(4, min_rounds=1, max_rounds=2)
     assert sorted(seconds) == [1, 2, 4] and choice in seconds
     assert all(t > 0 for t in seconds.values())
+
+
+def test_idle_requests_run_in_the_callers_thread_and_busy_ones_batch_behind_the_run(engine: Engine) -> None:
+    """run_if_idle: at idle the decoding thread runs inference itself; during a run, newcomers queue and batch."""
+    frames, goal = _inputs(engine, 6)
+    expected = engine.predict(frames, goal)
+    ran_in: list[str] = []
+    sizes: list[int] = []
+    release = threading.Event()
+
+    def run(f: np.ndarray, g: np.ndarray) -> np.ndarray:
+        ran_in.append(threading.current_thread().name)
+        sizes.append(f.shape[0])
+        if len(sizes) == 1:
+            release.wait(10)  # hold the first (direct) run so others arrive while it is in progress
+        return engine.predict(f, g)
+
+    metrics = ServiceMetrics()
+    batcher = MicroBatcher(run, max_batch=8, max_wait_s=0.0, metrics=metrics)
+    first: dict[str, object] = {}
+    direct = threading.Thread(target=lambda: first.update(r=batcher.run_if_idle(frames[0], goal[0])), name="decoder-0")
+    direct.start()
+    deadline = time.monotonic() + 10
+    while not sizes and time.monotonic() < deadline:
+        time.sleep(0.001)
+    # A run is in progress: no second direct run; the others queue up behind it.
+    assert batcher.run_if_idle(frames[1], goal[1]) is None
+    futures = [batcher.submit(frames[i], goal[i]) for i in range(1, 6)]
+    assert batcher.run_if_idle(frames[1], goal[1]) is None  # others are waiting: submit, keep FIFO
+    release.set()
+    direct.join(10)
+    got = [f.result(timeout=30).actions for f in futures]
+    batcher.close()
+    result = first["r"]
+    assert result is not None and ran_in[0] == "decoder-0"  # the caller's own thread, no hand-off
+    np.testing.assert_allclose(result.actions, expected[0], atol=1e-5)  # type: ignore[attr-defined]
+    assert result.batch_size == 1 and result.queue_ms < 5.0  # type: ignore[attr-defined]
+    for i, a in enumerate(got, start=1):
+        np.testing.assert_allclose(a, expected[i], atol=1e-5)
+    assert ran_in[1].startswith("vanp-infer") and sizes[1:] == [5]  # one batch of everything that waited
+    assert b"vanp_batch_size_count 2.0" in metrics.render()  # both runs observed
+
+
+def test_direct_run_errors_reach_the_caller(engine: Engine) -> None:
+    def broken(f: np.ndarray, g: np.ndarray) -> np.ndarray:
+        raise RuntimeError("onnxruntime exploded")
+
+    batcher = MicroBatcher(broken, max_batch=4)
+    frames, goal = _inputs(engine, 1)
+    with pytest.raises(RuntimeError, match="exploded"):
+        batcher.run_if_idle(frames[0], goal[0])
+    # The slot was given back: the worker still runs (and reports) the next request.
+    with pytest.raises(RuntimeError, match="exploded"):
+        batcher.submit(frames[0], goal[0]).result(timeout=10)
+    batcher.close()
