@@ -4,6 +4,13 @@ Static QDQ quantization (per-channel int8 weights, uint8 activations, MinMax cal
 convolutions as fast QLinear kernels; dynamic quantization would turn them into slow ConvInteger ops
 on the CPU. Only Conv / MatMul / Gemm are quantized: LayerNorm, Softmax and the goal features stay
 in float, where int8 would cost accuracy for no speed.
+
+Before quantizing, the per-channel normalization constants ahead of the first convolution are
+broadcast to whole frames (:func:`expand_channel_constants`). onnxruntime runs int8 convolutions in
+NHWC and drops the frames' transpose, so a ``(1, 3, 1, 1)`` mean/std would broadcast over an
+innermost axis of 3, about 13x slower than in NCHW: on the small backbone those two ops alone cost
+more than its int8 convolutions save. Full-frame constants broadcast along the batch only, in
+either layout, with the same values.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+from onnx import numpy_helper
 
 from export.checks import Windows
 from export.contract import Contract
@@ -23,6 +31,43 @@ log = logging.getLogger(__name__)
 
 INT8_OPS = ["Conv", "MatMul", "Gemm"]
 FP16_KEEP_FLOAT32 = ["Gelu"]
+_ELEMENTWISE = {"Add", "Sub", "Mul", "Div"}
+
+
+def expand_channel_constants(model: onnx.ModelProto) -> int:
+    """Broadcast ``(1, C, 1, 1)`` constants of elementwise ops to their frames' ``(1, C, H, W)``; returns how many.
+
+    Only where shape inference knows the other operand's ``(N, C, H, W)`` with fixed C, H, W. Each
+    rewritten input gets its own expanded copy, so other users of the constant are untouched.
+    """
+    inits = {t.name: t for t in model.graph.initializer}
+    shapes: dict[str, list[int | None]] = {}
+    for vi in [*model.graph.value_info, *model.graph.input]:
+        dims = vi.type.tensor_type.shape.dim
+        shapes[vi.name] = [d.dim_value if d.HasField("dim_value") else None for d in dims]
+    expanded = 0
+    for node in model.graph.node:
+        if node.op_type not in _ELEMENTWISE or len(node.input) != 2:
+            continue
+        for k, name in enumerate(node.input):
+            const = inits.get(name)
+            other = shapes.get(node.input[1 - k])
+            if const is None or other is None or len(other) != 4:
+                continue
+            c, h, w = other[1], other[2], other[3]
+            if c is None or h is None or w is None or list(const.dims) != [1, c, 1, 1] or (h, w) == (1, 1):
+                continue
+            full = np.ascontiguousarray(np.broadcast_to(numpy_helper.to_array(const), (1, c, h, w)))  # (1, C, H, W)
+            new_name = f"{name}_expanded_{node.name or expanded}"
+            model.graph.initializer.append(numpy_helper.from_array(full, new_name))
+            node.input[k] = new_name
+            expanded += 1
+    used = {i for n in model.graph.node for i in n.input} | {o.name for o in model.graph.output}
+    keep = [t for t in model.graph.initializer if t.name in used]
+    if len(keep) != len(model.graph.initializer):
+        del model.graph.initializer[:]
+        model.graph.initializer.extend(keep)
+    return expanded
 
 
 def to_fp16(src: Path, dst: Path) -> Path:
@@ -76,6 +121,18 @@ class _Reader:
         pass
 
 
+def prepare_for_int8(src: Path, dst: Path) -> int:
+    """onnxruntime's pre-processing (shape inference, graph cleanup), then :func:`expand_channel_constants`."""
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        quant_pre_process(str(src), str(dst))
+    model = onnx.load(str(dst))
+    n = expand_channel_constants(model)
+    onnx.save(model, str(dst))
+    return n
+
+
 def to_int8_static(src: Path, dst: Path, calib: Windows, contract: Contract, work_dir: Path) -> Path:
     """Static QDQ int8 copy of ``src``, activation ranges calibrated on ``calib`` windows."""
     from onnxruntime.quantization import (
@@ -85,15 +142,13 @@ def to_int8_static(src: Path, dst: Path, calib: Windows, contract: Contract, wor
         QuantType,
         quantize_static,
     )
-    from onnxruntime.quantization.shape_inference import quant_pre_process
 
     class Reader(_Reader, CalibrationDataReader):
         pass
 
     pre = work_dir / ".int8-pre.onnx"
-    # Shape inference + graph cleanup first, as onnxruntime recommends; its logging is noisy.
-    with contextlib.redirect_stdout(io.StringIO()):
-        quant_pre_process(str(src), str(pre))
+    n_expanded = prepare_for_int8(src, pre)
+    with contextlib.redirect_stdout(io.StringIO()):  # onnxruntime's quantization logging is noisy
         quantize_static(
             str(pre),
             str(dst),
@@ -108,5 +163,6 @@ def to_int8_static(src: Path, dst: Path, calib: Windows, contract: Contract, wor
     pre.unlink(missing_ok=True)
     for leftover in work_dir.glob("*.onnx-augmented*"):  # calibration scratch files, if any remain
         leftover.unlink(missing_ok=True)
-    log.info("int8 QDQ model calibrated on %d %s windows", len(calib), calib.split)
+    log.info("int8 QDQ model calibrated on %d %s windows (%d normalization constants expanded to frames)",
+             len(calib), calib.split, n_expanded)
     return dst

@@ -206,3 +206,28 @@ def test_contract_missing_is_refused(tiny_artifact: Path, tmp_path: Path) -> Non
     onnx.save(model, str(tmp_path / "bare.onnx"))
     with pytest.raises(ContractError, match="no vanp contract"):
         Contract.from_metadata(_session(tmp_path / "bare.onnx").get_modelmeta().custom_metadata_map)
+
+
+def test_int8_prep_expands_the_normalization_without_changing_the_graphs_answers(
+    tiny_artifact: Path, held_out, loaded, tmp_path: Path
+) -> None:
+    """The int8 pre-processing broadcasts the per-channel mean/std to whole frames: same numbers, new shapes."""
+    import onnx
+
+    from export.quantize import prepare_for_int8
+
+    _, contract, _ = loaded
+    pre = tmp_path / "pre.onnx"
+    n = prepare_for_int8(tiny_artifact / "policy.onnx", pre)
+    assert n == 2  # the mean (Sub) and the std (Div) ahead of the first convolution
+    h, w = contract.input.height, contract.input.width
+    shapes = {t.name: list(t.dims) for t in onnx.load(str(pre)).graph.initializer}
+    assert sum(1 for name, dims in shapes.items() if "_expanded_" in name and dims == [1, 3, h, w]) == 2
+    assert not any(dims == [1, 3, 1, 1] for dims in shapes.values())  # nothing left to broadcast per channel
+    frames, goal = held_out["frames"], held_out["goal"]
+    before = _run_policy(_session(tiny_artifact / "policy.onnx"), contract, frames, goal)
+    after = _run_policy(_session(pre), contract, frames, goal)
+    np.testing.assert_allclose(after, before, rtol=0, atol=1e-6)
+    # The shipped int8 graph was built from the expanded form.
+    int8_inits = {t.name for t in onnx.load(str(tiny_artifact / "policy.int8.onnx")).graph.initializer}
+    assert any("_expanded_" in name for name in int8_inits)
