@@ -11,6 +11,11 @@ NHWC and drops the frames' transpose, so a ``(1, 3, 1, 1)`` mean/std would broad
 innermost axis of 3, about 13x slower than in NCHW: on the small backbone those two ops alone cost
 more than its int8 convolutions save. Full-frame constants broadcast along the batch only, in
 either layout, with the same values.
+
+The layer that writes the actions (:func:`output_layers`) stays in float, as is usual for a
+network's last layer: every output passes through it, and its int8 rounding was the worst-case error
+(on the default model, max abs vs fp32 0.107 with it quantized, 0.037 without; it is ~1 % of the
+head's FLOPs).
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -121,7 +127,34 @@ class _Reader:
         pass
 
 
-def prepare_for_int8(src: Path, dst: Path) -> int:
+def output_layers(model: onnx.ModelProto) -> list[str]:
+    """Names of the quantizable nodes (Conv/MatMul/Gemm) nearest each graph output: the last layers."""
+    producer = {out: node for node in model.graph.node for out in node.output}
+    found: list[str] = []
+    seen: set[int] = set()
+    stack = [o.name for o in model.graph.output]
+    while stack:
+        tensor = stack.pop()
+        node = producer.get(tensor)
+        if node is None or id(node) in seen:
+            continue
+        seen.add(id(node))
+        if node.op_type in INT8_OPS:
+            found.append(node.name)
+            continue  # stop here: everything upstream may be quantized
+        stack.extend(node.input)
+    return found
+
+
+@dataclass(frozen=True)
+class Int8Prep:
+    """What :func:`prepare_for_int8` changed: constants expanded, nodes kept in float."""
+
+    expanded: int
+    keep_float: list[str]
+
+
+def prepare_for_int8(src: Path, dst: Path) -> Int8Prep:
     """onnxruntime's pre-processing (shape inference, graph cleanup), then :func:`expand_channel_constants`."""
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -130,7 +163,7 @@ def prepare_for_int8(src: Path, dst: Path) -> int:
     model = onnx.load(str(dst))
     n = expand_channel_constants(model)
     onnx.save(model, str(dst))
-    return n
+    return Int8Prep(expanded=n, keep_float=output_layers(model))
 
 
 def to_int8_static(src: Path, dst: Path, calib: Windows, contract: Contract, work_dir: Path) -> Path:
@@ -147,7 +180,7 @@ def to_int8_static(src: Path, dst: Path, calib: Windows, contract: Contract, wor
         pass
 
     pre = work_dir / ".int8-pre.onnx"
-    n_expanded = prepare_for_int8(src, pre)
+    prep = prepare_for_int8(src, pre)
     with contextlib.redirect_stdout(io.StringIO()):  # onnxruntime's quantization logging is noisy
         quantize_static(
             str(pre),
@@ -159,10 +192,11 @@ def to_int8_static(src: Path, dst: Path, calib: Windows, contract: Contract, wor
             weight_type=QuantType.QInt8,
             calibrate_method=CalibrationMethod.MinMax,
             op_types_to_quantize=INT8_OPS,
+            nodes_to_exclude=prep.keep_float,
         )
     pre.unlink(missing_ok=True)
     for leftover in work_dir.glob("*.onnx-augmented*"):  # calibration scratch files, if any remain
         leftover.unlink(missing_ok=True)
-    log.info("int8 QDQ model calibrated on %d %s windows (%d normalization constants expanded to frames)",
-             len(calib), calib.split, n_expanded)
+    log.info("int8 QDQ model calibrated on %d %s windows (%d normalization constants expanded to frames; "
+             "kept in float: %s)", len(calib), calib.split, prep.expanded, ", ".join(prep.keep_float) or "none")
     return dst

@@ -218,8 +218,8 @@ def test_int8_prep_expands_the_normalization_without_changing_the_graphs_answers
 
     _, contract, _ = loaded
     pre = tmp_path / "pre.onnx"
-    n = prepare_for_int8(tiny_artifact / "policy.onnx", pre)
-    assert n == 2  # the mean (Sub) and the std (Div) ahead of the first convolution
+    prep = prepare_for_int8(tiny_artifact / "policy.onnx", pre)
+    assert prep.expanded == 2  # the mean (Sub) and the std (Div) ahead of the first convolution
     h, w = contract.input.height, contract.input.width
     shapes = {t.name: list(t.dims) for t in onnx.load(str(pre)).graph.initializer}
     assert sum(1 for name, dims in shapes.items() if "_expanded_" in name and dims == [1, 3, h, w]) == 2
@@ -228,6 +228,13 @@ def test_int8_prep_expands_the_normalization_without_changing_the_graphs_answers
     before = _run_policy(_session(tiny_artifact / "policy.onnx"), contract, frames, goal)
     after = _run_policy(_session(pre), contract, frames, goal)
     np.testing.assert_allclose(after, before, rtol=0, atol=1e-6)
-    # The shipped int8 graph was built from the expanded form.
-    int8_inits = {t.name for t in onnx.load(str(tiny_artifact / "policy.int8.onnx")).graph.initializer}
+    # The layer that writes the actions is the one kept in float: a Gemm/MatMul reading the head's last hidden layer.
+    nodes = {n.name: n for n in onnx.load(str(pre)).graph.node}
+    assert len(prep.keep_float) == 1 and nodes[prep.keep_float[0]].op_type in ("Gemm", "MatMul")
+    # The shipped int8 graph was built from the expanded form, with that layer still float (no QDQ on its weight).
+    int8 = onnx.load(str(tiny_artifact / "policy.int8.onnx"))
+    int8_inits = {t.name for t in int8.graph.initializer}
     assert any("_expanded_" in name for name in int8_inits)
+    last = next(n for n in int8.graph.node if n.name == prep.keep_float[0])
+    assert last.input[1] in int8_inits  # the float weight itself, not a DequantizeLinear output
+    assert any(n.op_type == "DequantizeLinear" for n in int8.graph.node)  # the rest is quantized
