@@ -334,21 +334,23 @@ def create_app(
     }
 
     # ---- probes and metadata ------------------------------------------------------------------
+    # Probes and metadata are async: they never block, and a sync route would wait for a threadpool
+    # thread, which under load competes with request decoding.
 
     @app.get("/healthz", tags=["probes"])
-    def healthz() -> dict[str, str]:
+    async def healthz() -> dict[str, str]:
         """Liveness: the process is up (never touches the model)."""
         return {"status": "ok"}
 
     @app.get("/readyz", tags=["probes"], responses={503: {"description": "not ready yet (or the model was refused)"}})
-    def readyz() -> JSONResponse:
+    async def readyz() -> JSONResponse:
         """Readiness: 200 once the model is loaded, its contract accepted and warmed up; 503 before."""
         if state.ready and state.engine is not None:
             return JSONResponse({"status": "ready", "model": state.engine.model_info.to_dict()})
         return JSONResponse({"status": state.status, "detail": state.error}, status_code=503)
 
     @app.get("/metadata", tags=["model"], dependencies=auth, responses=errors)
-    def metadata() -> dict[str, Any]:
+    async def metadata() -> dict[str, Any]:
         """The model's contract and provenance, and the service's batching and input limits."""
         eng, _ = ready_engine()
         return {
@@ -423,22 +425,22 @@ def create_app(
         return eng, batcher
 
     @app.get("/v2", tags=["open inference protocol"])
-    def oip_server() -> dict[str, Any]:
+    async def oip_server() -> dict[str, Any]:
         """Server metadata."""
         return {"name": "vanp", "version": _package_version(), "extensions": []}
 
     @app.get("/v2/health/live", tags=["open inference protocol"])
-    def oip_live() -> dict[str, bool]:
+    async def oip_live() -> dict[str, bool]:
         """Server liveness."""
         return {"live": True}
 
     @app.get("/v2/health/ready", tags=["open inference protocol"])
-    def oip_ready() -> JSONResponse:
+    async def oip_ready() -> JSONResponse:
         """Server readiness (200 and ready=true once the model is warmed up; 503 before)."""
         return JSONResponse({"ready": state.ready}, status_code=200 if state.ready else 503)
 
     @app.get("/v2/models/{name}", tags=["open inference protocol"], dependencies=auth)
-    def oip_metadata(name: str) -> dict[str, Any]:
+    async def oip_metadata(name: str) -> dict[str, Any]:
         """Model metadata: input and output tensors (-1 = any batch)."""
         eng, _ = oip_model(name)
         c = eng.contract
@@ -458,7 +460,7 @@ def create_app(
         }
 
     @app.get("/v2/models/{name}/ready", tags=["open inference protocol"], dependencies=auth)
-    def oip_model_ready(name: str) -> JSONResponse:
+    async def oip_model_ready(name: str) -> JSONResponse:
         """Model readiness."""
         if not state.ready or state.engine is None:
             return JSONResponse({"name": name, "ready": False}, status_code=503)
