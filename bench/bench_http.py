@@ -16,7 +16,9 @@ an in-process onnxruntime session with the same thread settings:
    (max batch 8 with warm-up autotuning, 2 ms wait), batching forced to 8 (autotune off), and no
    batching (max batch 1); throughput, p50/p99, and the worst ``/healthz`` latency during the bursts
    (the event loop must never block);
-3. RSS (VmRSS / VmHWM) of every server process.
+3. RSS (VmRSS / VmHWM) of every server process;
+4. first, in-process: what decoding one request's frames costs (base64, six JPEG decodes through the
+   service's decoder and through Pillow alone, the whole ``parse_predict_json``), for both bodies.
 
 Run: ``python bench/run.py http`` (or ``--quick``).
 """
@@ -183,6 +185,44 @@ async def _burst(url: str, body: dict[str, Any], n: int, concurrency: int) -> tu
     return lat, wall, max(health)
 
 
+def _decode_costs(contract: Any, body: dict[str, Any], rounds: int) -> dict[str, float]:
+    """Median ms of base64, six JPEG decodes (service decoder, Pillow alone) and the whole parse of one body."""
+    from service import images
+    from service.schemas import decode_base64, parse_predict_json
+
+    raw = json.dumps(body).encode()
+    jpegs = [decode_base64(f, "f", 1 << 24) for f in body["frames"]]
+    h, w = contract.input.height, contract.input.width
+    fast = images.simplejpeg
+
+    def pillow_decode() -> None:
+        images.simplejpeg = None  # the Pillow path, as on an install without simplejpeg
+        try:
+            for j in jpegs:
+                images.decode_image(j, h, w, field="f")
+        finally:
+            images.simplejpeg = fast
+
+    times = interleave({
+        "base64 x6": lambda: [decode_base64(f, "f", 1 << 24) for f in body["frames"]],
+        "jpeg x6 (service)": lambda: [images.decode_image(j, h, w, field="f") for j in jpegs],
+        "jpeg x6 (pillow)": pillow_decode,
+        "parse_predict_json": lambda: parse_predict_json(raw, contract),
+    }, rounds=rounds, warmup=20, shuffle_seed=0)
+    return {"JPEG KB each": sum(map(len, jpegs)) / len(jpegs) / 1024,
+            **{f"{k} ms": median(v) * 1e3 for k, v in times.items() if k != "matmul"}}
+
+
+def decode_breakdown(contract: Any, rounds: int) -> list[dict[str, Any]]:
+    """In-process cost of the service's work on one request's frames, for the world and the noise body."""
+    from service import images
+
+    decoder = "simplejpeg" if images.simplejpeg is not None else "pillow"
+    bodies = {"world": world_request(contract)[0], "noise": _request(contract, 0)[0]}
+    return [{"frames": kind, **_decode_costs(contract, body, rounds), "decoder": decoder}
+            for kind, body in bodies.items()]
+
+
 def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
     """All measurements for one model."""
     import httpx
@@ -296,8 +336,12 @@ def run(quick: bool) -> dict[str, Any]:
     if "resnet50" in only:
         models["resnet50 (random weights)"] = resnet50_artifact()
     from bench.common import matmul_gflops
+    from export.contract import Contract
 
     result: dict[str, Any] = {"threads": THREADS, "quick": quick, "models": {}, "matmul_gflops_start": matmul_gflops()}
+    result["decode_breakdown"] = decode_breakdown(Contract(), 100 if quick else 400)
+    print(table(result["decode_breakdown"], list(result["decode_breakdown"][0])))
+    print()
     for name, path in models.items():
         result["models"][name] = bench_model(name, path, quick)
     rows, crows = [], []
