@@ -2,12 +2,16 @@
 
 Decoding is defensive because the bytes come from the network: the declared size is checked
 against a pixel limit *before* any pixel is decoded (decompression bombs), truncated files are
-errors rather than grey padding, and only JPEG and PNG are accepted. Baseline colour and grey JPEGs
-(what cameras send) go through simplejpeg, libjpeg-turbo with Pillow's own decoding settings (exact
-DCT, fancy upsampling) and about a third of Pillow's per-image cost on 98x126 frames; anything it
-refuses or warns about (CMYK, corrupt or truncated data) falls back to Pillow, which decides. Geometry (centre-crop,
-antialiased bilinear resize, RGB conversion) is the contract's own ``crop_resize``, the same
-function the dataset writer uses, so a served frame matches a training frame bit for bit.
+errors rather than grey padding, and only JPEG and PNG are accepted.
+
+Colour and grey JPEGs (what cameras send) go through simplejpeg: libjpeg-turbo with Pillow's own
+decoding settings (exact DCT, fancy upsampling), so the pixels are identical, at less than half of
+Pillow's per-image cost on 98x126 frames (``bench/run.py http`` prints both). Anything simplejpeg
+refuses or warns about (CMYK, corrupt or truncated data) takes Pillow's path, which decides.
+
+Geometry (centre-crop, antialiased bilinear resize, RGB conversion) is the contract's own
+``crop_resize``, the same function the dataset writer uses, so a served frame matches a training
+frame bit for bit.
 """
 
 from __future__ import annotations
