@@ -27,8 +27,11 @@ setup: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# Extra flags for the default-model build (`--quick`: tiny sizes, a smoke build; the tests use it).
+DEFAULT_MODEL_FLAGS ?=
+
 $(MODEL)/policy.onnx: | $(STAMP)
-	$(BIN)/vanp-train default-model --out $(MODEL)
+	$(BIN)/vanp-train default-model --out $(MODEL) $(DEFAULT_MODEL_FLAGS)
 
 default-model: $(MODEL)/policy.onnx
 
