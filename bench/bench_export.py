@@ -1,9 +1,10 @@
 """Exported policies: onnxruntime vs PyTorch eager, int8 vs fp32, streaming vs full policy, FLOP floor.
 
 For the small backbone, ResNet-18 and ResNet-50 (random Kaiming weights; paper sizes otherwise:
-E = 512, a 4-layer Transformer), all at 1 thread, interleaved per round with a matmul reference:
+E = 512, a 4-layer Transformer), at 1 thread unless said, interleaved per round with a matmul reference:
 
-- onnxruntime fp32 ``policy.onnx`` vs PyTorch eager at batch 1 and 8 (target ≤ 0.7x);
+- onnxruntime fp32 ``policy.onnx`` vs PyTorch eager at batch 1 and 8 (target ≤ 0.7x), at 1 thread and
+  again with every core (the service's setting), in a second interleaved pass;
 - fp16 vs fp32 at batch 1 on the CPU execution provider (for docs/edge.md: fp16 is a GPU variant);
 - static QDQ int8 vs fp32 at batch 1 and 8 (target ≤ 0.6x), calibrated on synthetic dataset windows,
   with the 5 s MSE of each against the windows' ground truth (random weights: the relative change is
@@ -17,6 +18,7 @@ E = 512, a 4-layer Transformer), all at 1 thread, interleaved per round with a m
 from __future__ import annotations
 
 import json
+import os
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -117,6 +119,21 @@ def bench_backbone(backbone: str, data: Path, work: Path, rounds: int) -> dict[s
     assert np.abs(run_streaming(sess["encoder"], sess["head"], contract, f1, g1) - fp32_out[:1]).max() < 1e-4
     times = interleave(variants, rounds=rounds, warmup=1)
     med = {k: median(v) for k, v in times.items()}
+    # The same comparison with every core (how the service runs: intra-op threads = cores), in its own
+    # interleaved pass so PyTorch's global thread count changes only once.
+    cores = os.cpu_count() or 1
+    torch.set_num_threads(cores)
+    try:
+        pol_all = session(paths["policy"], threads=cores)
+        times_all = interleave({
+            "torch b1 all cores": lambda: torch_run(tf1, tg1),
+            "ort fp32 b1 all cores": lambda: run_policy(pol_all, contract, f1, g1, batch=1),
+            "torch b8 all cores": lambda: torch_run(tf8, tg8),
+            "ort fp32 b8 all cores": lambda: run_policy(pol_all, contract, f8, g8, batch=8),
+        }, rounds=rounds, warmup=1)
+    finally:
+        torch.set_num_threads(1)
+    med.update({k: median(v) for k, v in times_all.items() if k != "matmul"})
     gflops = 2.0 * 1024**3 * 3 / med["matmul"] / 1e9  # bench.common.matmul_seconds: 3 x 1024^3 matmuls
     flops = _frame_flops(model, contract.input.height, contract.input.width)
     per_frame = med["encoder tauP frames"] / t
@@ -128,6 +145,8 @@ def bench_backbone(backbone: str, data: Path, work: Path, rounds: int) -> dict[s
         "ratios": {
             "ort/torch b1": med["ort fp32 b1"] / med["torch b1"],
             "ort/torch b8": med["ort fp32 b8"] / med["torch b8"],
+            "ort/torch b1 all cores": med["ort fp32 b1 all cores"] / med["torch b1 all cores"],
+            "ort/torch b8 all cores": med["ort fp32 b8 all cores"] / med["torch b8 all cores"],
             "int8/fp32 b1": med["ort int8 b1"] / med["ort fp32 b1"],
             "int8/fp32 b8": med["ort int8 b8"] / med["ort fp32 b8"],
             "fp16/fp32 b1": med["ort fp16 b1"] / med["ort fp32 b1"],
@@ -137,6 +156,7 @@ def bench_backbone(backbone: str, data: Path, work: Path, rounds: int) -> dict[s
         "frame_gflop": flops / 1e9,
         "per_frame_ms": per_frame * 1e3,
         "floor_ms": floor * 1e3,
+        "cores": cores,
         "mse_5s": {"fp32": acc32["mse_5s"], "int8": acc8["mse_5s"]},
         "int8_mse_5s_change": acc8["mse_5s"] / acc32["mse_5s"] - 1.0,
         "int8_max_abs_vs_fp32": float(np.abs(int8_out - fp32_out).max()),
@@ -181,8 +201,23 @@ def run(quick: bool = False) -> dict[str, Any]:
                 "stream/full": r["ratios"]["streaming/full b1"],
             }
         )
+    core_rows = [
+        {
+            "backbone": r["backbone"],
+            "threads": r["cores"],
+            "torch b1 ms": r["median_s"]["torch b1 all cores"] * 1e3,
+            "ort b1 ms": r["median_s"]["ort fp32 b1 all cores"] * 1e3,
+            "ort/torch b1": r["ratios"]["ort/torch b1 all cores"],
+            "torch b8 ms": r["median_s"]["torch b8 all cores"] * 1e3,
+            "ort b8 ms": r["median_s"]["ort fp32 b8 all cores"] * 1e3,
+            "ort/torch b8": r["ratios"]["ort/torch b8 all cores"],
+        }
+        for r in results
+    ]
     cols = list(rows[0])
     print(table(rows, cols))
+    print()
+    print(table(core_rows, list(core_rows[0])))
     acc_rows = [
         {
             "backbone": r["backbone"],
