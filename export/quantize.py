@@ -8,7 +8,7 @@ in float, where int8 would cost accuracy for no speed.
 Before quantizing, the per-channel normalization constants ahead of the first convolution are
 broadcast to whole frames (:func:`expand_channel_constants`). onnxruntime runs int8 convolutions in
 NHWC and drops the frames' transpose, so a ``(1, 3, 1, 1)`` mean/std would broadcast over an
-innermost axis of 3, about 13x slower than in NCHW: on the small backbone those two ops alone cost
+innermost axis of 3, over 10x slower than in NCHW: on the small backbone those two ops alone cost
 more than its int8 convolutions save. Full-frame constants broadcast along the batch only, in
 either layout, with the same values.
 
