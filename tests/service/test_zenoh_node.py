@@ -224,7 +224,7 @@ def test_stream_equals_full_window_policy_sampled_by_header_stamp(engine: Engine
 def test_stream_sampled_by_arrival_time(engine: Engine, client: ZenohClient, windows: list[WindowRequest]) -> None:
     """Plain JPEG frames published at 4 Hz: one trajectory once six have arrived, equal to the policy's."""
     w = windows[2]
-    client.send_goal(float(w.goal[0]), float(w.goal[1]))
+    send_goal_blocking(client, float(w.goal[0]), float(w.goal[1]))
     start = time.monotonic()
     for i, jpeg in enumerate(w.jpegs):
         time.sleep(max(0.0, start + 0.25 * i - time.monotonic()))
@@ -293,12 +293,19 @@ def test_ros2_cdr_in_twist_and_path_out(engine: Engine, node: ZenohNode, endpoin
             s.declare_subscriber(f"vanp/{ROS_ROBOT}/trajectory", lambda smp: got["json"].put(smp.payload.to_bytes())),
             s.declare_subscriber(f"vanp/{ROS_ROBOT}/error", lambda smp: got["error"].put(smp.payload.to_bytes())),
         ]
+        block = zenoh.CongestionControl.BLOCK  # a test's burst must not lose frames (see send_cdr)
+        goal_key = f"{ROS_NS}/vanp/local_goal"
         # Handshake (see connect()): malformed CDR on the goal key comes back as an error for the robot.
-        s.put(f"{ROS_NS}/vanp/local_goal", b"\x00\x01\x00\x00junk")
+        s.put(goal_key, b"\x00\x01\x00\x00junk", congestion_control=block)
         assert json.loads(got["error"].get(timeout=10))["source"] == "goal"
-        s.put(f"{ROS_NS}/vanp/local_goal", ros2.encode_point_stamped(x, y, 7.0))
+        s.put(goal_key, ros2.encode_point_stamped(x, y, 7.0), congestion_control=block)
+        # The node holds the goal once a malformed one sent after it comes back (see send_goal_blocking):
+        # goal and camera are different keys, handed over in either order.
+        s.put(goal_key, b"\x00\x01\x00\x00junk", congestion_control=block)
+        assert json.loads(got["error"].get(timeout=10))["source"] == "goal"
         for i, jpeg in enumerate(w.jpegs):
-            s.put(f"{ROS_NS}/camera/image_raw/compressed", ros2.encode_compressed_image(jpeg, 7.0 + 0.25 * i))
+            s.put(f"{ROS_NS}/camera/image_raw/compressed", ros2.encode_compressed_image(jpeg, 7.0 + 0.25 * i),
+                  congestion_control=block)
         twist = ts.deserialize_cdr(got["cmd_vel"].get(timeout=10), "geometry_msgs/msg/Twist")
         path = ts.deserialize_cdr(got["path"].get(timeout=10), "nav_msgs/msg/Path")
         answer = json.loads(got["json"].get(timeout=10))
