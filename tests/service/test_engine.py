@@ -251,7 +251,7 @@ def _pillow_decode(data: bytes, h: int, w: int) -> np.ndarray:
         ("CMYK", {"quality": 90}),  # not a fast-path colour space: Pillow decides
     ],
 )
-def test_fast_jpeg_path_equals_pillow(mode: str, save: dict[str, object]) -> None:
+def test_fast_jpeg_path_equals_pillow(mode: str, save: dict[str, object], monkeypatch: pytest.MonkeyPatch) -> None:
     """simplejpeg (when installed) decodes camera JPEGs bit for bit as Pillow does, at any size."""
     from service import images
 
@@ -268,9 +268,13 @@ def test_fast_jpeg_path_equals_pillow(mode: str, save: dict[str, object]) -> Non
     fast = images._decode_jpeg_fast(data, field="f", max_pixels=10**8)
     if images.simplejpeg is not None:
         assert (fast is None) == (mode == "CMYK")  # the fast path really ran for camera colour spaces
+    # An install without simplejpeg takes the Pillow path for every JPEG, with the same pixels.
+    monkeypatch.setattr(images, "simplejpeg", None)
+    assert images._decode_jpeg_fast(data, field="f", max_pixels=10**8) is None
+    np.testing.assert_array_equal(decode_image(data, h, w, field="f"), got)
 
 
-def test_fast_jpeg_path_refuses_bombs_and_truncation_like_pillow() -> None:
+def test_fast_jpeg_path_refuses_bombs_and_truncation_like_pillow(monkeypatch: pytest.MonkeyPatch) -> None:
     from service import images
 
     contract = Contract()
@@ -285,3 +289,8 @@ def test_fast_jpeg_path_refuses_bombs_and_truncation_like_pillow() -> None:
         assert images._decode_jpeg_fast(jpeg[: len(jpeg) // 2], field="f", max_pixels=10**8) is None
     with pytest.raises(InputError, match="corrupt or truncated"):
         decode_image(jpeg[: len(jpeg) // 2], h, w, field="f")
+    # The Pillow path (no simplejpeg) refuses the same bomb from its header, naming the field.
+    monkeypatch.setattr(images, "simplejpeg", None)
+    with pytest.raises(InputError, match="1600x1200 = 1920000 pixels") as info:
+        decode_image(big, h, w, field="frames[4]", max_pixels=1_000_000)
+    assert info.value.field == "frames[4]"
