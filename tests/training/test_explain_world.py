@@ -79,8 +79,12 @@ def test_explain_cli_writes_picture_and_attention_for_each_encoder(seg_world: Pa
     shares = att["encoders"]["vanp"]["omega"]["all"]
     assert sum(shares[c]["pixels"]["mean"] for c in SEGMENT_LABELS) == pytest.approx(1.0)
     assert set(att["windows"]) >= {"all"} and att["windows"]["all"] == rep["windows_explained"]
+    # the derived row is the share of the three classes together, per window (so its mean is the sum of theirs)
+    both = shares["pedestrians + obstacles"]["attention"]
+    parts = [shares[c]["attention"]["mean"] for c in ("pedestrian", "obstacle", "unmapped")]
+    assert both["mean"] == pytest.approx(sum(parts)) and both["lower"] <= both["mean"] <= both["upper"]
     md = (out / "attention.md").read_text()
-    assert "n/a: no weights" in md and "| pedestrian |" in md
+    assert "n/a: no weights" in md and "| pedestrian |" in md and "| pedestrians + obstacles |" in md
     assert (out / "explain.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "attention" in capsys.readouterr().out
 

@@ -34,6 +34,11 @@ from training.models import FrameEncoder, PolicyModel
 TARGETS = ("omega", "v")  # Σ ω̂ (index 1 of the action pair) and Σ v̂ (index 0)
 
 
+# Derived rows of the attention table: what the paper's activation maps claim VANP looks at (people and
+# obstacles, mapped or not), as one share per window.
+GROUPS: dict[str, tuple[str, ...]] = {"pedestrians + obstacles": ("pedestrian", "obstacle", "unmapped")}
+
+
 def cam_layer(encoder: FrameEncoder) -> nn.Module:
     """The last convolutional stage of p_φ: the ResNet's ``layer4``, or the small CNN's last ReLU."""
     bb = encoder.backbone
@@ -231,12 +236,17 @@ def measure_attention(maps: dict[str, dict[str, np.ndarray]], win: ExplainWindow
     subsets = {"all": np.ones(len(win.groups), bool)}
     if win.vision_needed is not None:
         subsets["vision_needed"] = win.vision_needed
-    out: dict[str, Any] = {"classes": list(names), "windows": {k: int(v.sum()) for k, v in subsets.items()},
+    out: dict[str, Any] = {"classes": list(names), "groups": {g: list(m) for g, m in GROUPS.items() if set(m) <= set(names)},
+                           "windows": {k: int(v.sum()) for k, v in subsets.items()},
                            "worlds": int(len(np.unique(win.groups))), "encoders": {}}  # fmt: skip
     for enc, by_target in maps.items():
         out["encoders"][enc] = {}
         for target in TARGETS:
             att, pix = class_shares(by_target[target], win.labels, len(names))
+            # The derived rows (e.g. "pedestrians + obstacles") are per-window sums of class shares, bootstrapped
+            # as a whole: a sum of the per-class intervals would not be an interval of the sum.
+            cols = {c: j for j, c in enumerate(names)}
+            parts = {g: [cols[c] for c in members] for g, members in GROUPS.items() if all(c in cols for c in members)}
             res: dict[str, Any] = {}
             for sub, mask in subsets.items():
                 res[sub] = {
@@ -244,6 +254,9 @@ def measure_attention(maps: dict[str, dict[str, np.ndarray]], win: ExplainWindow
                         "pixels": clustered_mean_ci(pix[mask, j], win.groups[mask], n_boot)}
                     for j, c in enumerate(names)
                 }  # fmt: skip
+                for g, js in parts.items():
+                    res[sub][g] = {"attention": clustered_mean_ci(att[mask][:, js].sum(1), win.groups[mask], n_boot),
+                                   "pixels": clustered_mean_ci(pix[mask][:, js].sum(1), win.groups[mask], n_boot)}
             out["encoders"][enc][target] = res
     return out
 
@@ -263,7 +276,7 @@ def attention_markdown(rep: dict[str, Any], na: dict[str, str] | None = None) ->
             if n == 0:
                 lines += ["| (no windows) |" + " |" * (len(encs) + len(na) + 1), ""]
                 continue
-            for c in rep["classes"]:
+            for c in [*rep["classes"], *rep.get("groups", {})]:
                 pix = rep["encoders"][encs[0]][target][sub][c]["pixels"] if encs else {"mean": float("nan")}
                 cells = []
                 for e in encs:

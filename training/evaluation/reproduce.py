@@ -375,7 +375,8 @@ def tables(root: Path | str, cfg: ReproduceConfig) -> dict[str, Any]:
             for mode in cfg.table1.modes:
                 base = t1_name(enc, frames, mode, 0).rsplit("-s", 1)[0]
                 t1[base] = {"encoder": enc, "frames": frames, "mode": mode,
-                            **entry(base, None if enc == "imagenet" else "vanp")}  # fmt: skip
+                            # random is pre-vanp's encoder *before* training: no pretext cost or stop to report
+                            **entry(base, "vanp" if enc == "vanp" else None)}  # fmt: skip
     t2 = {}
     alias = pretext_of(cfg)
     for v, label in table2_rows(cfg):
