@@ -91,7 +91,7 @@ def test_every_paper_cell_is_planned_and_configs_load() -> None:
     assert len([c for c in cells if c.kind == "pretext"]) == 7  # λ = 0.7 shares the VANP run
     goalin = next(c for c in cells if c.name == "pre-goalin-s0")
     assert "model.goal_mode=in" in goalin.config["overrides"] and "loss.lam=0" in goalin.config["overrides"]
-    for name in ("reproduce-paper", "reproduce-paper-smoke"):
+    for name in ("reproduce-paper", "reproduce-paper-smoke", "reproduce-paper-smoke-cpu"):
         p = load_reproduce_config(name)
         assert p.pretext.config == "pretext-paper.yaml"
     with pytest.raises(ConfigError, match="table1.encoders"):
