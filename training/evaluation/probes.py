@@ -35,7 +35,8 @@ import torch
 
 from training.dataset.format import Dataset
 from training.dataset.windows import FrameCache, WindowConfig, WindowIndex
-from training.errors import DatasetError, UserError
+from training.errors import UserError
+from training.evaluation.resim import ray_cast, replay
 
 log = logging.getLogger(__name__)
 
@@ -52,42 +53,21 @@ CLASSES = ("ped_side", "world")
 # --------------------------------------------------------------------------------------------
 
 
-def _ray_cast(sdf: Any, origin: np.ndarray, bearings: np.ndarray, max_range: float) -> np.ndarray:
-    """Sphere-trace rays (world-frame bearings) on ``sdf`` -> (R,) hit distance, ``max_range`` where none."""
-    dirs = np.stack([np.cos(bearings), np.sin(bearings)], axis=-1)  # (R, 2)
-    t = np.zeros(len(bearings))
-    for _ in range(64):
-        d = sdf(origin[None] + t[:, None] * dirs)
-        t = np.minimum(t + np.maximum(d, 0.01), max_range)
-        if np.all((d < 0.02) | (t >= max_range)):
-            break
-    return np.minimum(t, max_range)
-
-
 def simulate_labels(world_seed: int, length: int, gt: np.ndarray | None) -> dict[str, np.ndarray]:
     """Re-run world ``world_seed`` for ``length`` ticks (no pixels) -> per-tick privileged labels.
 
-    ``gt`` (T, 3) is the dataset's stored ground-truth pose; the re-simulation must reproduce it.
+    ``gt`` (T, 3) is the dataset's stored ground-truth pose; the re-simulation must reproduce it
+    (:func:`training.evaluation.resim.replay` refuses otherwise).
     """
-    from training.world.env import World
-    from training.world.expert import Expert
     from training.world.render import CAMERA_HFOV_DEG
 
-    world = World()
-    world.reset(world_seed)
-    expert = Expert.for_world(world)  # as training.world.run.run_world drives it
     half = np.radians(CAMERA_HFOV_DEG) / 2
     rel = np.linspace(-half, half, N_RAYS)  # (R,) ray bearings in the robot frame, CCW positive (left)
     out = {k: np.zeros(length) for k in ("obstacle_range", "obstacle_bearing", "ped_side")}
-    sdf = world.layout.static.sdf
-    for k in range(length):
+    for k, world in enumerate(replay(world_seed, length, gt)):
+        sdf = world.layout.static.sdf
         pose = world.gt_pose
-        if gt is not None and not np.allclose(pose, gt[k], atol=1e-6):
-            raise DatasetError(
-                f"world seed {world_seed}: re-simulated pose at tick {k} {pose.round(4).tolist()} differs from the "
-                f"dataset's {np.round(gt[k], 4).tolist()}: the world changed since this dataset was made; re-synthesize it"
-            )
-        hits = _ray_cast(sdf, pose[:2], pose[2] + rel, MAX_RANGE)
+        hits = ray_cast(sdf, pose[:2], pose[2] + rel, MAX_RANGE)
         i = int(np.argmin(hits))
         out["obstacle_range"][k] = hits[i]
         out["obstacle_bearing"][k] = rel[i] if hits[i] < MAX_RANGE else np.nan
@@ -100,13 +80,11 @@ def simulate_labels(world_seed: int, length: int, gt: np.ndarray | None) -> dict
             seen = (np.abs(bear) <= half) & (rng <= PED_RANGE)
             if seen.any():
                 # not hidden behind a static surface
-                free = _ray_cast(sdf, pose[:2], pose[2] + bear[seen], PED_RANGE) >= rng[seen] - 0.3
+                free = ray_cast(sdf, pose[:2], pose[2] + bear[seen], PED_RANGE) >= rng[seen] - 0.3
                 if free.any():
                     j = np.flatnonzero(seen)[free][np.argmin(rng[seen][free])]
                     side = 1 if bear[j] > 0 else 2
         out["ped_side"][k] = side
-        v, w = expert.act()
-        world.step(v, w)
     return out
 
 
