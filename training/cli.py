@@ -36,6 +36,7 @@ EVAL_COMMANDS = {
     "score": "training.evaluation.cli",
     "claim": "training.evaluation.claim_cli",
     "probe": "training.evaluation.probe_cli",
+    "privileged": "training.evaluation.privileged_cli",
     "drive": "training.evaluation.drive.cli",
     "explain": "training.evaluation.explain_cli",
     "reproduce": "training.evaluation.reproduce_cli",
