@@ -97,3 +97,22 @@ def test_privileged_command_bad_input_exits_2(tiny_world: Path, tmp_path: Path, 
     assert eval_cli(["privileged", "--data", str(tiny_world), "--test", str(tiny_world), "--out", str(tmp_path),
                      "--hidden", "0"]) == 2  # fmt: skip
     assert "--hidden" in capsys.readouterr().err
+
+
+def test_privileged_command_refuses_a_dataset_its_world_no_longer_reproduces(tiny_world: Path, tmp_path: Path,
+                                                                             capsys) -> None:
+    import shutil
+
+    data = tmp_path / "changed"
+    shutil.copytree(tiny_world, data, ignore=shutil.ignore_patterns(".cache"))
+    manifest = json.loads((data / "manifest.json").read_text())
+    test_id = Dataset.open(tiny_world).split_ids("test")[0]
+    for r in manifest["trajectories"]:
+        if r["id"] == test_id:
+            r["meta"]["world_seed"] += 1  # another world than the one that made these poses
+    (data / "manifest.json").write_text(json.dumps(manifest))
+    out = tmp_path / "p"
+    assert eval_cli(["privileged", "--data", str(tiny_world), "--test", str(data), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "re-simulated pose at tick 0" in err and "re-synthesize" in err and "Traceback" not in err
+    assert not (out / "goal-only").exists()  # refused before anything trained

@@ -297,26 +297,27 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
             raise UserError(f"{ds.root}: the privileged baseline needs built-in-world datasets (their state is re-simulated)")
     tau_p = cfg.model.tau_p
 
-    # 1. goal-only, by the downstream loop itself
-    t = time.perf_counter()
-    run = train_downstream(cfg)
-    goal_model, goal_contract, goal_meta = load_policy(run / "checkpoints" / "policy.safetensors")
-    goal_train_s = time.perf_counter() - t
-    test_cache = FrameCache(test_ds, cache_dir)
-    test_idx = make_index(test_ds, test_split, cfg, test_cache, goal_contract, train=False)
-    gp = predict_windows(goal_model, test_idx, goal_contract.input.n_frames)
-
-    # 2. the privileged MLP on the same windows
+    # 1. the windows and their privileged state (first: a changed world is refused before anything trains)
     contract = dataset_contract(train_ds)
-    if contract.actions != goal_contract.actions or contract.dt != goal_contract.dt:
-        raise UserError("internal: goal-only's action limits differ from the dataset's")
-    train_cache = FrameCache(train_ds, cache_dir)
+    train_cache, test_cache = FrameCache(train_ds, cache_dir), FrameCache(test_ds, cache_dir)
     train_idx = make_index(train_ds, cfg.data.train_split, cfg, train_cache, contract, train=True)
     val_idx = make_index(train_ds, cfg.data.val_split, cfg, train_cache, contract, train=False)
+    test_idx = make_index(test_ds, test_split, cfg, test_cache, contract, train=False)
     t = time.perf_counter()
     priv_train = privileged_state(train_ds, train_cache, [cfg.data.train_split, cfg.data.val_split])
     priv_test = privileged_state(test_ds, test_cache, [test_split])
     replay_s = time.perf_counter() - t
+
+    # 2. goal-only, by the downstream loop itself, scored on the same test windows
+    t = time.perf_counter()
+    run = train_downstream(cfg)
+    goal_model, goal_contract, goal_meta = load_policy(run / "checkpoints" / "policy.safetensors")
+    goal_train_s = time.perf_counter() - t
+    if goal_contract.actions != contract.actions or goal_contract.dt != contract.dt:
+        raise UserError("internal: goal-only's action limits differ from the dataset's")
+    gp = predict_windows(goal_model, test_idx, goal_contract.input.n_frames)
+
+    # 3. the privileged MLP, same recipe and windows
     mlp, mlp_metrics = train_privileged(replace(cfg, run=replace(cfg.run, name="privileged-mlp")), train_idx, val_idx,
                                         priv_train, hidden, contract.dt)  # fmt: skip
     ppred, ptarget = predict(mlp, priv_test, test_idx, tau_p)
@@ -329,7 +330,7 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
         extra={"rays": N_RAYS, "ray_range_m": RAY_RANGE, "peds": N_PEDS, "tau_p": tau_p},
     ))  # fmt: skip
 
-    # 3. scores and the ratio
+    # 4. scores and the ratio
     spec, dt = contract.actions, contract.dt
     groups = window_groups(test_idx)
     errs = {"goal-only": {"5s": window_errors(gp.pred, gp.target, spec, dt), "3s": window_errors(gp.pred, gp.target, spec, dt, 12)},
