@@ -13,7 +13,15 @@ from training.cli import evaluate as eval_cli
 from training.dataset.format import Dataset
 from training.dataset.windows import FrameCache
 from training.errors import DatasetError
-from training.evaluation.privileged import N_PEDS, N_RAYS, PED_FIELDS, RAY_RANGE, privileged_state, ray_bearings, tick_features
+from training.evaluation.privileged import (
+    N_PEDS,
+    N_RAYS,
+    PED_FIELDS,
+    RAY_RANGE,
+    privileged_state,
+    ray_bearings,
+    tick_features,
+)
 from training.evaluation.resim import replay
 
 

@@ -121,6 +121,7 @@ def privileged_state(ds: Dataset, cache: FrameCache, splits: list[str]) -> Privi
     records = {r.id: r for r in ds.manifest.trajectories}
     bearings = ray_bearings()
     for split in splits:
+        t0 = time.perf_counter()
         for tid in ds.split_ids(split):
             rec = records[tid]
             seed = rec.meta.get("world_seed")
@@ -136,6 +137,8 @@ def privileged_state(ds: Dataset, cache: FrameCache, splits: list[str]) -> Privi
                                            world.crowd.vel, bearings)  # fmt: skip
                 out.vel[o + k], out.rays[o + k], out.peds[o + k] = vel, rays, peds
             out.replayed[o : o + len(tr)] = True
+        log.info("replayed %s split %s: %d trajectories in %.0f s", ds.root, split, len(ds.split_ids(split)),
+                 time.perf_counter() - t0)  # fmt: skip
     return out
 
 
