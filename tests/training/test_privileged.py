@@ -79,17 +79,25 @@ def test_the_replay_reproduces_the_stored_poses_and_a_changed_world_is_refused(t
 
 def test_privileged_command_trains_both_and_writes_the_table(tiny_world: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "p"
-    rc = eval_cli(["privileged", "--data", str(tiny_world), "--test", str(tiny_world), "--out", str(out),
+    # Scored on every window (all 3 worlds; a smoke test, not a held-out score): in one world the far goal changes.
+    rc = eval_cli(["privileged", "--data", str(tiny_world), "--test", str(tiny_world), "--test-split", "all", "--out", str(out),
                    "--set", "optim.epochs=2", "--set", "optim.batch_size=4", "--set", "model.head_hidden=16",
                    "--set", "model.goal_dim=8", "--hidden", "16", "--n-boot", "200"])  # fmt: skip
     assert rc == 0
     rep = json.loads((out / "privileged.json").read_text())
     assert set(rep["models"]) == {"goal-only", "privileged-mlp"}
-    assert rep["sizes"]["test_worlds"] == 1 and rep["sizes"]["train_worlds"] == 1
+    assert rep["sizes"]["test_worlds"] == 3 and rep["sizes"]["train_worlds"] == 1
     assert rep["features"]["inputs"] == 3 + 2 * 6 + N_RAYS + N_PEDS * PED_FIELDS
     g, m = rep["models"]["goal-only"]["mse_pos_5s"], rep["models"]["privileged-mlp"]["mse_pos_5s"]
     assert rep["ratio_5s"]["point"] == pytest.approx(g / m)
     assert rep["ratio_5s"]["lower"] <= rep["ratio_5s"]["point"] <= rep["ratio_5s"]["upper"]
+    b = rep["far_goal_breakdown"]
+    assert 0 < b["far_goal_switch_share"] < 1
+    n = rep["sizes"]["test_windows"]
+    assert b["ratio_5s_no_switch"]["windows"] == pytest.approx(n * (1 - b["far_goal_switch_share"]))
+    share = b["far_goal_switch_share"]
+    mean = share * b["mse_pos_5s"]["goal-only"]["switch"] + (1 - share) * b["mse_pos_5s"]["goal-only"]["no_switch"]
+    assert mean == pytest.approx(g)
     assert (out / "privileged-mlp.safetensors").is_file() and (out / "goal-only" / "checkpoints" / "policy.safetensors").is_file()
     printed = capsys.readouterr().out
     assert "| privileged-mlp |" in printed and "Ratio goal-only / privileged at 5 s" in printed

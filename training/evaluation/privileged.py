@@ -142,6 +142,45 @@ def privileged_state(ds: Dataset, cache: FrameCache, splits: list[str]) -> Privi
     return out
 
 
+def cached_state(out: Path, ds: Dataset, cache: FrameCache, splits: list[str]) -> Privileged:
+    """:func:`privileged_state`, kept in ``out`` (keyed by the dataset's manifest, the splits and the feature
+    sizes) so a rerun into the same ``--out`` skips the replay; written atomically, read without pickle."""
+    import io
+
+    from training.dataset.format import atomic_write_bytes, manifest_sha256
+
+    key = f"{manifest_sha256(ds.root)[:16]}-{'-'.join(splits)}-r{N_RAYS}-{RAY_RANGE:g}m-p{N_PEDS}"
+    path = out / f"privileged-state-{key}.npz"
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            if z["replayed"].shape == (cache.frames.shape[0],):
+                log.info("privileged state from %s", path)
+                return Privileged(z["vel"], z["rays"], z["peds"], z["replayed"])
+    priv = privileged_state(ds, cache, splits)
+    buf = io.BytesIO()
+    np.savez(buf, vel=priv.vel, rays=priv.rays, peds=priv.peds, replayed=priv.replayed)
+    atomic_write_bytes(path, buf.getvalue())
+    return priv
+
+
+def far_goal_switches(ds: Dataset, cache: FrameCache, index: WindowIndex, horizon: int) -> np.ndarray | None:
+    """(N,) bool per window of ``index``: the expert's far goal changes within steps t .. t+``horizon`` (it was
+    reached, or given up as stuck, and the next one taken), which no input of either baseline (nor a camera)
+    reveals. ``None`` for a dataset without logged far goals."""
+    far = np.full((cache.frames.shape[0], 2), np.nan)  # world-frame far goal per tick
+    for tid in ds.split_ids(index.split):
+        tr = ds.trajectory(tid)
+        if tr.far_goal is None or tr.gt is None:
+            return None
+        o, yaw = cache.offsets[tid], tr.gt[:, 2]
+        c, s = np.cos(yaw), np.sin(yaw)
+        fx, fy = tr.far_goal[:, 0], tr.far_goal[:, 1]  # robot frame of the true pose (x forward, y left)
+        far[o : o + len(tr)] = np.stack([tr.gt[:, 0] + c * fx - s * fy, tr.gt[:, 1] + s * fx + c * fy], -1)
+    steps = index.centers[:, None] + np.arange(horizon + 1)[None, :]  # (N, τF + 1)
+    moved = np.linalg.norm(far[steps] - far[index.centers][:, None], axis=-1)  # (N, τF + 1) m
+    return np.nanmax(moved, axis=1) > 0.05  # far goals are metres apart; 5 cm is round-off
+
+
 def window_inputs(priv: Privileged, centers: np.ndarray, goal: np.ndarray, tau_p: int) -> np.ndarray:
     """(B,) global indices of t + (B, 2) polar goals -> (B, 3 + 2·τP + N_RAYS + N_PEDS·5) MLP inputs.
 
@@ -307,8 +346,8 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
     val_idx = make_index(train_ds, cfg.data.val_split, cfg, train_cache, contract, train=False)
     test_idx = make_index(test_ds, test_split, cfg, test_cache, contract, train=False)
     t = time.perf_counter()
-    priv_train = privileged_state(train_ds, train_cache, [cfg.data.train_split, cfg.data.val_split])
-    priv_test = privileged_state(test_ds, test_cache, [test_split])
+    priv_train = cached_state(out, train_ds, train_cache, [cfg.data.train_split, cfg.data.val_split])
+    priv_test = cached_state(out, test_ds, test_cache, [test_split])
     replay_s = time.perf_counter() - t
 
     # 2. goal-only, by the downstream loop itself, scored on the same test windows
@@ -345,6 +384,20 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
         return 1.0 / (1.0 - r) if r < 1 else math.inf  # goal-only / privileged = 1 / (1 - reduction)
 
     lower, upper = ratio(red.lower), ratio(red.upper)
+    breakdown = None
+    switch = far_goal_switches(test_ds, test_cache, test_idx, cfg.model.horizon)
+    if switch is not None and 0 < switch.sum() < len(switch) and len(np.unique(groups[~switch])) > 1:
+        keep = ~switch
+        sub = clustered_reduction(errs["privileged-mlp"]["5s"][keep], errs["goal-only"]["5s"][keep], groups[keep],
+                                  model="privileged-mlp", baseline="goal-only", n_boot=n_boot, seed=0)  # fmt: skip
+        breakdown = {
+            "far_goal_switch_share": float(switch.mean()),
+            "goal_only_error_share_in_switch_windows": float(errs["goal-only"]["5s"][switch].sum() / errs["goal-only"]["5s"].sum()),
+            "mse_pos_5s": {name: {"switch": float(e["5s"][switch].mean()), "no_switch": float(e["5s"][keep].mean())}
+                           for name, e in errs.items()},
+            "ratio_5s_no_switch": {"point": float(errs["goal-only"]["5s"][keep].mean() / errs["privileged-mlp"]["5s"][keep].mean()),
+                                   "lower": ratio(sub.lower), "upper": ratio(sub.upper), "windows": int(keep.sum())},
+        }  # fmt: skip
     point = float(errs["goal-only"]["5s"].mean() / errs["privileged-mlp"]["5s"].mean())
     goal_metrics = goal_meta.metrics
     report: dict[str, Any] = {
@@ -371,6 +424,7 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
         "ratio_5s": {"point": point, "lower": lower, "upper": upper, "level": red.level, "n_boot": n_boot,
                      "reduction": red.to_json(), "target": TARGET_RATIO, "holds": bool(point >= TARGET_RATIO),
                      "lower_holds": bool(lower >= TARGET_RATIO)},
+        "far_goal_breakdown": breakdown,
         "wall_s": {"replay": round(replay_s, 1), "total": round(time.perf_counter() - t0, 1)},
         "host": {"cpus": os.cpu_count(), "python": platform.python_version(), "load_avg": list(os.getloadavg()),
                  "avx512_vnni": _has_vnni(), "torch_threads": torch.get_num_threads()},
@@ -404,6 +458,7 @@ def privileged_markdown(rep: dict[str, Any]) -> str:
         f"[{r['lower']:.2f}, {r['upper']:.2f}], {r['n_boot']} draws of the test worlds); target ≥ {r['target']:g}: "
         f"**{'holds' if r['holds'] else 'does not hold'}** (lower bound {'≥' if r['lower_holds'] else '<'} {r['target']:g}).",
         "",
+        *_breakdown_lines(rep.get("far_goal_breakdown")),
         f"Sizes: {s['train_worlds']} train / {s['val_worlds']} val worlds ({s['train_windows']} / {s['val_windows']} windows), "
         f"{s['test_worlds']} test worlds ({s['test_windows']} windows); goal `{rep['goal']['definition']}` "
         f"(train {rep['goal']['train']}, test {rep['goal']['test']}); {rep['epochs']} epochs, seed {rep['seed']}. "
@@ -413,3 +468,18 @@ def privileged_markdown(rep: dict[str, Any]) -> str:
         f"load average at the end {', '.join(f'{x:.1f}' for x in rep['host']['load_avg'])}.",
     ]
     return "\n".join(lines) + "\n"
+
+
+def _breakdown_lines(b: dict[str, Any] | None) -> list[str]:
+    if not b:
+        return []
+    m, r = b["mse_pos_5s"], b["ratio_5s_no_switch"]
+    return [
+        f"In {b['far_goal_switch_share']:.0%} of the test windows the expert's far goal changes within the 5 s (reached or "
+        f"given up, then the next one: nothing in either model's inputs tells where that one is); they hold "
+        f"{b['goal_only_error_share_in_switch_windows']:.0%} of goal-only's error. 5 s MSE in those / the other windows: "
+        f"goal-only {m['goal-only']['switch']:.4f} / {m['goal-only']['no_switch']:.4f}, privileged-mlp "
+        f"{m['privileged-mlp']['switch']:.4f} / {m['privileged-mlp']['no_switch']:.4f} m²; ratio on the other "
+        f"{r['windows']} windows {r['point']:.2f} [{r['lower']:.2f}, {r['upper']:.2f}].",
+        "",
+    ]
