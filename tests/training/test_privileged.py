@@ -18,6 +18,7 @@ from training.evaluation.privileged import (
     N_RAYS,
     PED_FIELDS,
     RAY_RANGE,
+    group_columns,
     privileged_state,
     ray_bearings,
     tick_features,
@@ -88,6 +89,8 @@ def test_privileged_command_trains_both_and_writes_the_table(tiny_world: Path, t
     assert set(rep["models"]) == {"goal-only", "privileged-mlp"}
     assert rep["sizes"]["test_worlds"] == 3 and rep["sizes"]["train_worlds"] == 1
     assert rep["features"]["inputs"] == 3 + 2 * 6 + N_RAYS + N_PEDS * PED_FIELDS
+    for name in ("goal-only", "privileged-mlp"):
+        assert rep["models"][name]["fit_mse_pos_5s"] > 0 and rep["models"][name]["val_mse_pos_5s"] > 0
     g, m = rep["models"]["goal-only"]["mse_pos_5s"], rep["models"]["privileged-mlp"]["mse_pos_5s"]
     assert rep["ratio_5s"]["point"] == pytest.approx(g / m)
     assert rep["ratio_5s"]["lower"] <= rep["ratio_5s"]["point"] <= rep["ratio_5s"]["upper"]
@@ -113,6 +116,10 @@ def test_privileged_command_bad_input_exits_2(tiny_world: Path, tmp_path: Path, 
     assert eval_cli(["privileged", "--data", str(tiny_world), "--test", str(tiny_world), "--out", str(tmp_path),
                      "--hidden", "0"]) == 2  # fmt: skip
     assert "--hidden" in capsys.readouterr().err
+    assert eval_cli(["privileged", "--data", str(tiny_world), "--test", str(tiny_world), "--out", str(tmp_path),
+                     "--inputs", "rays,lidar"]) == 2  # fmt: skip
+    assert "--inputs must name distinct groups" in capsys.readouterr().err
+    assert not (tmp_path / "goal-only").exists()
 
 
 def test_privileged_command_refuses_a_dataset_its_world_no_longer_reproduces(tiny_world: Path, tmp_path: Path,
@@ -132,3 +139,10 @@ def test_privileged_command_refuses_a_dataset_its_world_no_longer_reproduces(tin
     err = capsys.readouterr().err
     assert "re-simulated pose at tick 0" in err and "re-synthesize" in err and "Traceback" not in err
     assert not (out / "goal-only").exists()  # refused before anything trained
+
+
+def test_input_groups_select_their_columns() -> None:
+    assert group_columns(("goal",), 6).tolist() == [0, 1, 2]
+    cols = group_columns(("pedestrians", "goal"), 6)  # any order: columns stay in window_inputs' order
+    assert cols.tolist() == [0, 1, 2, *range(3 + 12 + N_RAYS, 3 + 12 + N_RAYS + N_PEDS * PED_FIELDS)]
+    assert len(group_columns(("goal", "velocity", "rays", "pedestrians"), 6)) == 3 + 12 + N_RAYS + N_PEDS * PED_FIELDS

@@ -58,6 +58,22 @@ RAY_RANGE = 5.0  # m: depth rays are capped here
 N_PEDS = 3
 PED_FIELDS = 5  # x, y, vx, vy, mask
 GOAL_FEATURES = 3  # goal_features(): distance / 10, cos(bearing), sin(bearing)
+#: Input groups, in the order of :func:`window_inputs`' columns; ``inputs=`` leaves groups out (ablations).
+FEATURE_GROUPS = ("goal", "velocity", "rays", "pedestrians")
+
+
+def group_columns(groups: tuple[str, ...] | list[str], tau_p: int) -> np.ndarray:
+    """The :func:`window_inputs` columns of ``groups`` (any order, each once, ``goal`` required) -> (F,) int."""
+    unknown = [g for g in groups if g not in FEATURE_GROUPS]
+    if unknown or "goal" not in groups or len(set(groups)) != len(groups):
+        raise UserError(f"--inputs must name distinct groups of {list(FEATURE_GROUPS)} including goal, got {list(groups)}")
+    sizes = {"goal": GOAL_FEATURES, "velocity": 2 * tau_p, "rays": N_RAYS, "pedestrians": N_PEDS * PED_FIELDS}
+    start, cols = 0, []
+    for g in FEATURE_GROUPS:
+        if g in groups:
+            cols.append(np.arange(start, start + sizes[g]))
+        start += sizes[g]
+    return np.concatenate(cols)
 TARGET_RATIO = 2.0  # issue 15: goal-only 5 s MSE >= 2x the privileged MLP's
 
 
@@ -203,19 +219,21 @@ def window_inputs(priv: Privileged, centers: np.ndarray, goal: np.ndarray, tau_p
 
 
 class PrivilegedMLP(nn.Module):
-    """Standardize the non-goal inputs, then Linear-ReLU-Linear-ReLU-Linear -> (B, τF, 2) normalized actions."""
+    """Pick the used input columns, standardize the non-goal ones, then Linear-ReLU-Linear-ReLU-Linear -> (B, τF, 2)."""
 
-    def __init__(self, n_in: int, hidden: int, horizon: int, mean: np.ndarray, std: np.ndarray) -> None:
+    def __init__(self, columns: np.ndarray, hidden: int, horizon: int, mean: np.ndarray, std: np.ndarray) -> None:
         super().__init__()
         self.horizon = horizon
+        n_in = len(columns)
+        self.register_buffer("columns", torch.as_tensor(columns, dtype=torch.long))
         self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
         self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
         self.net = nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                                  nn.Linear(hidden, horizon * 2))  # fmt: skip
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, F) raw inputs -> (B, τF, 2)."""
-        return self.net((x - self.mean) / self.std).view(-1, self.horizon, 2)
+        """(B, F_all) :func:`window_inputs` -> (B, τF, 2)."""
+        return self.net((x[:, self.columns] - self.mean) / self.std).view(-1, self.horizon, 2)
 
 
 def input_stats(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -240,7 +258,7 @@ def predict(model: PrivilegedMLP, priv: Privileged, index: WindowIndex, tau_p: i
 
 
 def train_privileged(cfg: DownstreamConfig, train_idx: WindowIndex, val_idx: WindowIndex | None, priv: Privileged,
-                     hidden: int, dt: float) -> tuple[PrivilegedMLP, dict[str, Any]]:
+                     hidden: int, dt: float, inputs: tuple[str, ...] = FEATURE_GROUPS) -> tuple[PrivilegedMLP, dict[str, Any]]:
     """Train the MLP with the downstream recipe of ``cfg`` -> (model with the selected epoch's weights, metrics)."""
     from training.dataset.loader import make_loader
     from training.downstream.loop import light_batches, make_optimizer
@@ -251,8 +269,9 @@ def train_privileged(cfg: DownstreamConfig, train_idx: WindowIndex, val_idx: Win
     torch.manual_seed(seed)
     # Input statistics over the training windows at the sent goal (the non-goal inputs do not depend on it).
     b = train_idx.batch(np.arange(len(train_idx)), np.random.default_rng(seed), images=False)
-    mean, std = input_stats(window_inputs(priv, b["center"], b["goal"], tau_p))
-    model = PrivilegedMLP(len(mean), hidden, cfg.model.horizon, mean, std)
+    columns = group_columns(inputs, tau_p)  # the goal group, when used, is always first
+    mean, std = input_stats(window_inputs(priv, b["center"], b["goal"], tau_p)[:, columns])
+    model = PrivilegedMLP(columns, hidden, cfg.model.horizon, mean, std)
     generator = torch.Generator().manual_seed(seed)
     loader = make_loader(train_idx, cfg.optim.batch_size, seed=seed, generator=generator)  # the policies' batch order
     epochs = cfg.epochs
@@ -307,7 +326,7 @@ def train_privileged(cfg: DownstreamConfig, train_idx: WindowIndex, val_idx: Win
 
 def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, config: str = "downstream-cpu.yaml",
                    overrides: list[str] | tuple[str, ...] = (), test_split: str = "test", hidden: int = 256,
-                   n_boot: int = 10_000) -> dict[str, Any]:
+                   n_boot: int = 10_000, inputs: tuple[str, ...] = FEATURE_GROUPS) -> dict[str, Any]:
     """Train goal-only and the privileged MLP on ``data`` (train / val), score both on ``test`` -> the report.
 
     Writes ``<out>/goal-only/`` (the goal-only run), ``<out>/privileged-mlp.safetensors``, ``<out>/privileged.json``
@@ -338,6 +357,7 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
         if ds.manifest.source.get("kind") != "sim":
             raise UserError(f"{ds.root}: the privileged baseline needs built-in-world datasets (their state is re-simulated)")
     tau_p = cfg.model.tau_p
+    group_columns(inputs, tau_p)  # a bad --inputs is refused before anything runs
 
     # 1. the windows and their privileged state (first: a changed world is refused before anything trains)
     contract = dataset_contract(train_ds)
@@ -361,7 +381,13 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
 
     # 3. the privileged MLP, same recipe and windows
     mlp, mlp_metrics = train_privileged(replace(cfg, run=replace(cfg.run, name="privileged-mlp")), train_idx, val_idx,
-                                        priv_train, hidden, contract.dt)  # fmt: skip
+                                        priv_train, hidden, contract.dt, tuple(inputs))  # fmt: skip
+    # in-sample (training windows at the sent goal) vs validation: how much of the fit is memorized
+    fit_idx = make_index(train_ds, cfg.data.train_split, cfg, train_cache, contract, train=False)
+    mlp_fit = trajectory_metrics(*predict(mlp, priv_train, fit_idx, tau_p), contract.actions, contract.dt)
+    mlp_val = trajectory_metrics(*predict(mlp, priv_train, val_idx, tau_p), contract.actions, contract.dt)
+    goal_fit = predict_windows(goal_model, fit_idx, goal_contract.input.n_frames)
+    goal_fit_m = trajectory_metrics(goal_fit.pred, goal_fit.target, contract.actions, contract.dt)
     ppred, ptarget = predict(mlp, priv_test, test_idx, tau_p)
     if not np.allclose(ptarget, gp.target):
         raise UserError("internal: the two baselines were scored on different test windows")
@@ -410,16 +436,18 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
         "goal": {"definition": test_idx.goal_definition, "train": list(cfg.data.goal_lookahead_m)
                  if test_idx.goal_definition in ("planner", "path-distance") else list(cfg.data.goal_horizon),
                  "test": cfg.data.goal_send_m if test_idx.goal_definition in ("planner", "path-distance") else cfg.data.goal_horizon[1]},
-        "features": {"goal": GOAL_FEATURES, "velocity_history_steps": tau_p, "rays": N_RAYS, "ray_range_m": RAY_RANGE,
+        "features": {"used": list(inputs), "goal": GOAL_FEATURES, "velocity_history_steps": tau_p, "rays": N_RAYS, "ray_range_m": RAY_RANGE,
                      "pedestrians": N_PEDS, "inputs": mlp_metrics["inputs"]},
         "models": {
             "goal-only": {"mse_pos_3s": float(errs["goal-only"]["3s"].mean()), "mse_pos_5s": float(errs["goal-only"]["5s"].mean()),
                           "test": trajectory_metrics(gp.pred, gp.target, spec, dt), "best_epoch": goal_metrics.get("best_epoch"),
-                          "parameters": goal_metrics.get("parameters", {}).get("trainable"), "train_wall_s": round(goal_train_s, 1)},
+                          "parameters": goal_metrics.get("parameters", {}).get("trainable"), "train_wall_s": round(goal_train_s, 1),
+                          "val_mse_pos_5s": goal_metrics.get("val", {}).get("mse_pos_5s"), "fit_mse_pos_5s": goal_fit_m["mse_pos_5s"]},
             "privileged-mlp": {"mse_pos_3s": float(errs["privileged-mlp"]["3s"].mean()),
                                "mse_pos_5s": float(errs["privileged-mlp"]["5s"].mean()),
                                "test": trajectory_metrics(ppred, ptarget, spec, dt), "best_epoch": mlp_metrics["best_epoch"],
-                               "parameters": mlp_metrics["parameters"], "hidden": hidden, "train_wall_s": mlp_metrics["wall_s"]},
+                               "parameters": mlp_metrics["parameters"], "hidden": hidden, "train_wall_s": mlp_metrics["wall_s"],
+                               "val_mse_pos_5s": mlp_val["mse_pos_5s"], "fit_mse_pos_5s": mlp_fit["mse_pos_5s"]},
         },
         "ratio_5s": {"point": point, "lower": lower, "upper": upper, "level": red.level, "n_boot": n_boot,
                      "reduction": red.to_json(), "target": TARGET_RATIO, "holds": bool(point >= TARGET_RATIO),
@@ -445,13 +473,14 @@ def privileged_markdown(rep: dict[str, Any]) -> str:
     """Both baselines' test MSEs, the ratio with its interval, sizes and wall time."""
     s, r, m = rep["sizes"], rep["ratio_5s"], rep["models"]
     lines = [
-        "| model | inputs | parameters | best epoch | pos MSE 3 s (m²) | pos MSE 5 s (m²) |",
-        "|---|---|--:|--:|--:|--:|",
+        "| model | inputs | parameters | best epoch | 5 s MSE train windows (m²) | 5 s MSE val | test pos MSE 3 s (m²) | test pos MSE 5 s (m²) |",
+        "|---|---|--:|--:|--:|--:|--:|--:|",
         f"| goal-only | polar goal | {m['goal-only']['parameters']} | {m['goal-only']['best_epoch']} | "
+        f"{m['goal-only']['fit_mse_pos_5s']:.4f} | {m['goal-only']['val_mse_pos_5s']:.4f} | "
         f"{m['goal-only']['mse_pos_3s']:.4f} | {m['goal-only']['mse_pos_5s']:.4f} |",
-        f"| privileged-mlp | goal + true (v, ω) × {rep['features']['velocity_history_steps']} + {rep['features']['rays']} rays "
-        f"(≤ {rep['features']['ray_range_m']:g} m) + nearest {rep['features']['pedestrians']} pedestrians | "
+        f"| privileged-mlp | {_inputs_text(rep['features'])} | "
         f"{m['privileged-mlp']['parameters']} | {m['privileged-mlp']['best_epoch']} | "
+        f"{m['privileged-mlp']['fit_mse_pos_5s']:.4f} | {m['privileged-mlp']['val_mse_pos_5s']:.4f} | "
         f"{m['privileged-mlp']['mse_pos_3s']:.4f} | {m['privileged-mlp']['mse_pos_5s']:.4f} |",
         "",
         f"Ratio goal-only / privileged at 5 s: **{r['point']:.2f}** ({r['level']:.0%} world-clustered bootstrap interval "
@@ -483,3 +512,9 @@ def _breakdown_lines(b: dict[str, Any] | None) -> list[str]:
         f"{r['windows']} windows {r['point']:.2f} [{r['lower']:.2f}, {r['upper']:.2f}].",
         "",
     ]
+
+
+def _inputs_text(f: dict[str, Any]) -> str:
+    parts = {"goal": "goal", "velocity": f"true (v, ω) × {f['velocity_history_steps']}",
+             "rays": f"{f['rays']} rays (≤ {f['ray_range_m']:g} m)", "pedestrians": f"nearest {f['pedestrians']} pedestrians"}
+    return " + ".join(parts[g] for g in f.get("used", FEATURE_GROUPS))

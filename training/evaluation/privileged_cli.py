@@ -28,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="dotted downstream-config override for both (repeatable), e.g. optim.epochs=30")
     parser.add_argument("--hidden", type=int, default=256, help="hidden width of the privileged MLP (default 256)")
+    parser.add_argument("--inputs", default="goal,velocity,rays,pedestrians",
+                        help="the MLP's input groups, comma-separated (an ablation leaves some out; goal is required)")
     parser.add_argument("--n-boot", type=int, default=10_000, help="bootstrap draws of the test worlds (default 10000)")
 
 
@@ -43,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
     if bad:
         raise UserError(f"--set must be KEY=VALUE, got {bad[0]!r}")
     report = run_privileged(args.data, args.test, args.out, config=args.config, overrides=args.set,
-                            test_split=args.test_split, hidden=args.hidden, n_boot=args.n_boot)  # fmt: skip
+                            test_split=args.test_split, hidden=args.hidden, n_boot=args.n_boot,
+                            inputs=tuple(g.strip() for g in args.inputs.split(",") if g.strip()))  # fmt: skip
     out = Path(args.out)
     print((out / "privileged.md").read_text())
     print(f"wrote {out / 'privileged.json'} and {out / 'privileged.md'} (target holds={report['ratio_5s']['holds']})")
