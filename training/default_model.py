@@ -49,6 +49,10 @@ class Plan:
     pretext_overrides: tuple[str, ...]
     downstream_config: str
     downstream_overrides: tuple[str, ...]
+    # DAgger rounds after behaviour cloning (round r drives at beta**r on dagger_worlds new worlds; 0: none).
+    dagger_rounds: int = 0
+    dagger_beta: float = 0.5
+    dagger_worlds: int = 20
 
 
 FULL = Plan(
@@ -64,6 +68,9 @@ FULL = Plan(
     ),
     downstream_config="downstream-cpu.yaml",
     downstream_overrides=("optim.epochs=50",),
+    dagger_rounds=0,
+    dagger_beta=0.5,
+    dagger_worlds=20,
 )  # fmt: skip
 QUICK = Plan(
     worlds=4,
@@ -81,6 +88,7 @@ QUICK = Plan(
     # batches of 4: 3 steps per epoch on the quick world, so the fault drill can kill a stage mid-epoch
     downstream_overrides=("optim.epochs=2", "optim.batch_size=4", "data.curate=false", "model.head_hidden=32",
                           "run.save_every=2"),
+    dagger_worlds=2,
 )  # fmt: skip
 
 
@@ -143,6 +151,7 @@ class Recipe:
     pre_cfg: Any  # PretextConfig
     ds_over: list[str]
     ds_cfg: Any  # DownstreamConfig
+    dagger: list[DaggerRound]
 
     @property
     def encoder(self) -> Path:
@@ -157,14 +166,45 @@ class Recipe:
         return {"pretext": pretext_digest, "config": stage_config(self.ds_cfg)}
 
     def digests(self) -> dict[str, str]:
-        """The world, pretext and downstream stage digests, exactly as :class:`Stages` stamps them."""
+        """Every stage's digest (world, pretext, downstream, then each DAgger round's data and downstream),
+        exactly as :class:`Stages` stamps them (the export stage hashes the trained weights: not here)."""
         world = _digest(self.world_key)
         pretext = _digest(self.pretext_settings(world))
-        return {"world": world, "pretext": pretext, "downstream": _digest(self.downstream_settings(pretext))}
+        out = {"world": world, "pretext": pretext, "downstream": _digest(self.downstream_settings(pretext))}
+        policy = out["downstream"]
+        for rnd in self.dagger:
+            data = out[f"dagger{rnd.round}-data"] = _digest(rnd.data_settings(policy))
+            policy = out[f"dagger{rnd.round}-downstream"] = _digest(rnd.downstream_settings(data))
+        return out
 
 
-def recipe(out: Path, work: Path | None = None, quick: bool = False) -> Recipe:
+@dataclass
+class DaggerRound:
+    """One DAgger round's settings: the last policy drives ``worlds`` new worlds at ``beta``, then retrains."""
+
+    round: int  # 1-based
+    beta: float  # the expert's share of executed commands: plan.dagger_beta ** round
+    worlds: int
+    ticks: int
+    seed: int  # world seeds of its new worlds: seed * 100000 + i
+    data: Path  # the aggregate (every earlier round's data plus this round's worlds)
+    ds_over: list[str]
+    ds_cfg: Any  # DownstreamConfig
+
+    def data_settings(self, policy_digest: str) -> dict[str, Any]:
+        """What the round's data stage digest covers (the policy that drives it, by its stage digest)."""
+        return {"policy": policy_digest, "beta": self.beta, "worlds": self.worlds, "ticks": self.ticks}
+
+    def downstream_settings(self, data_digest: str) -> dict[str, Any]:
+        """What the round's retraining digest covers."""
+        return {"data": data_digest, "config": stage_config(self.ds_cfg)}
+
+
+def recipe(out: Path, work: Path | None = None, quick: bool = False, dagger_rounds: int | None = None,
+           dagger_beta: float | None = None, dagger_worlds: int | None = None) -> Recipe:
     """The default model's recipe for ``--out`` (no training): world settings and resolved configs.
+
+    ``dagger_*`` left ``None`` take the plan's (``FULL``: the rounds the committed default model was built with).
 
     A committed artifact's ``build.json`` records :meth:`Recipe.digests`; a test recomputes them from
     the code, so a change to the world, a config or the plan says "rebuild the default model".
@@ -190,13 +230,26 @@ def recipe(out: Path, work: Path | None = None, quick: bool = False) -> Recipe:
                "model.mode=frozen", "model.frames=multi", "data.goal=planner", f"run.seed={plan.seed}",
                *plan.downstream_overrides]  # fmt: skip
     ds_cfg = load_config(DownstreamConfig, CONFIGS / plan.downstream_config, ds_over)
-    return Recipe(plan, out, work, data, runs, world_key, pre_over, pre_cfg, ds_over, ds_cfg)
+    rounds = plan.dagger_rounds if dagger_rounds is None else dagger_rounds
+    beta = plan.dagger_beta if dagger_beta is None else dagger_beta
+    n_worlds = plan.dagger_worlds if dagger_worlds is None else dagger_worlds
+    if rounds < 0 or not 0.0 <= beta <= 1.0 or n_worlds < 1:
+        raise UserError(f"--dagger-rounds must be >= 0, --dagger-beta in [0, 1] and --dagger-worlds >= 1, "
+                        f"got {rounds}, {beta}, {n_worlds}")
+    dagger = []
+    for r in range(1, rounds + 1):
+        r_data = work / f"data-dagger{r}"
+        r_over = [*ds_over, f"data.path={r_data}", f"run.name=policy-dagger{r}"]
+        dagger.append(DaggerRound(
+            round=r, beta=beta**r, worlds=n_worlds, ticks=plan.ticks, seed=plan.seed * 1000 + 500 + r, data=r_data,
+            ds_over=r_over, ds_cfg=load_config(DownstreamConfig, CONFIGS / plan.downstream_config, r_over)))  # fmt: skip
+    return Recipe(plan, out, work, data, runs, world_key, pre_over, pre_cfg, ds_over, ds_cfg, dagger)
 
 
 def build_default_model(
     out: Path, work: Path | None = None, quick: bool = False, threads: int = 0, export: bool = True,
     resume: bool = False,
-    dagger_rounds: int = 0, dagger_beta: float = 0.5, dagger_worlds: int | None = None,
+    dagger_rounds: int | None = None, dagger_beta: float | None = None, dagger_worlds: int | None = None,
 ) -> dict[str, Any]:
     """Run (or reuse) every stage; returns a summary with paths, timings and whether ONNX was exported.
 
@@ -213,12 +266,10 @@ def build_default_model(
 
     if threads > 0:
         torch.set_num_threads(threads)
-    rec = recipe(out, work, quick)
+    rec = recipe(out, work, quick, dagger_rounds, dagger_beta, dagger_worlds)
     plan, out, work, data, runs = rec.plan, rec.out, rec.work, rec.data, rec.runs
     has_export = export and importlib.util.find_spec("export.onnx_export") is not None
-    if dagger_rounds < 0 or not 0.0 <= dagger_beta <= 1.0:
-        raise UserError(f"--dagger-rounds must be >= 0 and --dagger-beta in [0, 1], got {dagger_rounds}, {dagger_beta}")
-    stages = Stages(work, (4 if has_export else 3) + 2 * dagger_rounds)
+    stages = Stages(work, (4 if has_export else 3) + 2 * len(rec.dagger))
     t0 = time.perf_counter()
 
     def make_world() -> None:
@@ -267,25 +318,21 @@ def build_default_model(
     # it visits, the aggregated data retrains the policy from the same pre-trained encoder.
     rounds: list[dict[str, Any]] = []
     round_data = data
-    for r in range(1, dagger_rounds + 1):
+    for rnd in rec.dagger:
         from training.evaluation.drive.dagger import aggregate_dagger
 
-        beta = dagger_beta**r
-        n_worlds = dagger_worlds or max(1, plan.worlds // 2)
-        prev_policy, next_data = policy, work / f"data-dagger{r}"
+        r, prev_policy = rnd.round, policy
         d_data = stages.run(
-            f"dagger{r}-data", {"policy": d_policy, "beta": beta, "worlds": n_worlds, "ticks": plan.ticks}, next_data,
-            lambda pp=prev_policy, nd=next_data, bd=round_data, b=beta, nw=n_worlds, rr=r: _in_child(
-                aggregate_dagger, bd, nd, str(pp), beta=b, worlds=nw, ticks=plan.ticks, seed=plan.seed * 1000 + 500 + rr,
-                tag=f"dagger{rr}"),
+            f"dagger{r}-data", rnd.data_settings(d_policy), rnd.data,
+            lambda pp=prev_policy, bd=round_data, rd=rnd: _in_child(
+                aggregate_dagger, bd, rd.data, str(pp), beta=rd.beta, worlds=rd.worlds, ticks=rd.ticks, seed=rd.seed,
+                tag=f"dagger{rd.round}"),
         )  # fmt: skip
-        r_over = [*ds_over, f"data.path={next_data}", f"run.name=policy-dagger{r}"]
-        r_cfg = load_config(DownstreamConfig, CONFIGS / plan.downstream_config, r_over)
         policy = runs / f"policy-dagger{r}" / "checkpoints" / POLICY_FILE
-        d_policy = stages.run(f"dagger{r}-downstream", {"data": d_data, "config": stage_config(r_cfg)}, policy,
-                              lambda o=r_over: downstream(o))
-        round_data = next_data
-        rounds.append({"round": r, "beta": beta, "worlds": n_worlds, "data": str(next_data), "policy": str(policy)})
+        d_policy = stages.run(f"dagger{r}-downstream", rnd.downstream_settings(d_data), policy,
+                              lambda o=rnd.ds_over: downstream(o))
+        round_data = rnd.data
+        rounds.append({"round": r, "beta": rnd.beta, "worlds": rnd.worlds, "data": str(rnd.data), "policy": str(policy)})
 
     summary: dict[str, Any] = {"plan": asdict(plan), "work": str(work), "data": str(data), "encoder": str(encoder),
                                "policy": str(policy), "dagger": rounds, "exported": False}  # fmt: skip
@@ -313,16 +360,26 @@ BUILD_FILE = "build.json"
 
 
 def write_build_record(rec: Recipe, dagger: list[dict[str, Any]]) -> Path:
-    """``<out>/build.json``: how this artifact was built (plan, stage digests, git revision, command)."""
+    """``<out>/build.json``: how this artifact was built (plan, stage digests, git revision, command).
+
+    The command names a DAgger flag only where it differs from the plan's default, so the plain
+    ``vanp-train default-model --out artifacts/default`` is the command of the committed default model.
+    """
     from training.checkpoint import git_revision
 
     argv = ["vanp-train", "default-model", "--out", str(rec.out)]
     if rec.plan is QUICK:
         argv.append("--quick")
-    if dagger:
-        argv += ["--dagger-rounds", str(len(dagger))]
+    if len(rec.dagger) != rec.plan.dagger_rounds:
+        argv += ["--dagger-rounds", str(len(rec.dagger))]
+    if rec.dagger and rec.dagger[0].beta != rec.plan.dagger_beta:
+        argv += ["--dagger-beta", str(rec.dagger[0].beta)]
+    if rec.dagger and rec.dagger[0].worlds != rec.plan.dagger_worlds:
+        argv += ["--dagger-worlds", str(rec.dagger[0].worlds)]
     record = {"format": "vanp-default-model-build/1", "command": " ".join(argv), "plan": asdict(rec.plan),
-              "digests": rec.digests(), "dagger_rounds": len(dagger), "git": git_revision()}
+              "digests": rec.digests(), "dagger_rounds": len(dagger),
+              "dagger": [{k: v for k, v in d.items() if k in ("round", "beta", "worlds")} for d in dagger],
+              "git": git_revision()}
     path = rec.out / BUILD_FILE
     atomic_write_json(path, record)
     return path
@@ -352,11 +409,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-export", action="store_true", help="stop after the policy checkpoint (no ONNX)")
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted pretext / downstream stage from its checkpoint (exact) instead of restarting it")
-    parser.add_argument("--dagger-rounds", type=int, default=0, help="DAgger rounds after behaviour cloning: the "
-                        "policy drives, the expert labels, the policy retrains on the aggregate (default: 0)")
-    parser.add_argument("--dagger-beta", type=float, default=0.5,
-                        help="round r executes the expert's command with probability beta**r (default: 0.5)")
-    parser.add_argument("--dagger-worlds", type=int, help="new worlds per DAgger round (default: half the plan's)")
+    parser.add_argument("--dagger-rounds", type=int, help="DAgger rounds after behaviour cloning: the policy drives, "
+                        f"the expert labels, the policy retrains on the aggregate (default: {FULL.dagger_rounds}; "
+                        f"--quick: {QUICK.dagger_rounds})")
+    parser.add_argument("--dagger-beta", type=float, help="round r executes the expert's command with probability "
+                        f"beta**r (default: {FULL.dagger_beta})")
+    parser.add_argument("--dagger-worlds", type=int, help=f"new worlds per DAgger round (default: {FULL.dagger_worlds}; "
+                        f"--quick: {QUICK.dagger_worlds})")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -58,8 +58,10 @@ def test_default_artifact_comes_from_this_codes_recipe() -> None:
     from training.default_model import recipe
 
     build = json.loads((DEFAULT / "build.json").read_text())
-    assert build["command"] == "vanp-train default-model --out artifacts/default" and build["dagger_rounds"] == 0
-    assert build["digests"] == recipe(Path("artifacts/default")).digests(), (
+    rec = recipe(Path("artifacts/default"))  # the plan's DAgger rounds: what `make default-model` builds
+    assert build["command"] == "vanp-train default-model --out artifacts/default"
+    assert build["dagger_rounds"] == rec.plan.dagger_rounds == len(rec.dagger)
+    assert build["digests"] == rec.digests(), (
         f"the world, a config or the plan changed since artifacts/default was built; {REBUILD}")
 
 

@@ -73,3 +73,44 @@ def test_default_model_resume_continues_an_interrupted_downstream_exactly(tmp_pa
     a = load_file(str(whole.parent / "default.work" / rel))
     b = load_file(str(out.parent / "default.work" / rel))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_default_model_recipe_digests_cover_the_dagger_rounds(tmp_path: Path) -> None:
+    """The DAgger rounds are part of the recipe: their stage digests are in ``build.json`` (so the committed
+    artifact's test sees a changed round), and the recorded command names only flags off the plan's defaults."""
+    from training.default_model import FULL, recipe, write_build_record
+
+    out = tmp_path / "default"
+    plain = recipe(out, dagger_rounds=0).digests()
+    assert set(plain) == {"world", "pretext", "downstream"}
+    two = recipe(out, dagger_rounds=2).digests()
+    assert set(two) == {*plain, "dagger1-data", "dagger1-downstream", "dagger2-data", "dagger2-downstream"}
+    assert {k: two[k] for k in plain} == plain  # rounds come after behaviour cloning and do not touch it
+    other_beta = recipe(out, dagger_rounds=2, dagger_beta=0.25).digests()
+    assert other_beta["dagger1-data"] != two["dagger1-data"] and other_beta["downstream"] == two["downstream"]
+    more_worlds = recipe(out, dagger_rounds=1, dagger_worlds=FULL.dagger_worlds + 1).digests()
+    assert more_worlds["dagger1-data"] != two["dagger1-data"]
+    rec = recipe(out, dagger_rounds=2)
+    assert [r.beta for r in rec.dagger] == [FULL.dagger_beta, FULL.dagger_beta**2]
+    assert len({r.seed for r in rec.dagger}) == 2  # every round drives new worlds
+
+    def command(**kw: object) -> str:
+        r = recipe(out, **kw)
+        out.mkdir(exist_ok=True)
+        build = json.loads(write_build_record(r, [{"round": d.round, "beta": d.beta, "worlds": d.worlds}
+                                                  for d in r.dagger]).read_text())
+        assert build["digests"] == r.digests() and build["dagger_rounds"] == len(r.dagger)
+        return build["command"]
+
+    assert command() == f"vanp-train default-model --out {out}"  # the plan's rounds: the plain command
+    assert command(dagger_rounds=FULL.dagger_rounds + 1).endswith(f"--dagger-rounds {FULL.dagger_rounds + 1}")
+    assert command(dagger_rounds=1, dagger_worlds=7).endswith("--dagger-worlds 7")
+
+
+def test_default_model_refuses_bad_dagger_settings(tmp_path: Path) -> None:
+    from training.default_model import recipe
+    from training.errors import UserError
+
+    for kw in ({"dagger_rounds": -1}, {"dagger_beta": 1.5}, {"dagger_worlds": 0}):
+        with pytest.raises(UserError, match="--dagger"):
+            recipe(tmp_path / "default", **kw)
