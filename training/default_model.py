@@ -192,8 +192,12 @@ class DaggerRound:
     ds_cfg: Any  # DownstreamConfig
 
     def data_settings(self, policy_digest: str) -> dict[str, Any]:
-        """What the round's data stage digest covers (the policy that drives it, by its stage digest)."""
-        return {"policy": policy_digest, "beta": self.beta, "worlds": self.worlds, "ticks": self.ticks}
+        """What the round's data stage digest covers (the policy that drives it, by its stage digest).
+
+        ``logs``: what each DAgger run records; runs cached before they logged the planner's route (which the
+        ``planner`` goal is read off) cannot be trained on, so the changed key rebuilds them."""
+        return {"policy": policy_digest, "beta": self.beta, "worlds": self.worlds, "ticks": self.ticks,
+                "logs": "route"}
 
     def downstream_settings(self, data_digest: str) -> dict[str, Any]:
         """What the round's retraining digest covers."""

@@ -310,6 +310,25 @@ def test_dagger_labels_are_the_experts_command_in_each_visited_state() -> None:
     assert 0 < mstats["policy_ticks"] < ticks
 
 
+def test_dagger_runs_log_the_planner_route_as_expert_runs_do() -> None:
+    """The default model trains on the ``planner`` goal, read off each tick's logged route: a DAgger run must
+    log it exactly as ``run_world`` does (with beta = 1 the expert drives every tick: the same run)."""
+    from training.evaluation.drive.dagger import dagger_run
+    from training.world.run import run_world
+
+    ticks = 12
+    run, _ = dagger_run(SEED, ticks, Scripted(0.3, 0.8), beta=1.0)
+    own = run_world(SEED, ticks, render=False)
+    assert run.route is not None and run.far_goal is not None and run.plan is not None
+    np.testing.assert_allclose(run.gt, own.gt)
+    np.testing.assert_allclose(run.route, own.route)
+    np.testing.assert_allclose(run.far_goal, own.far_goal)
+    np.testing.assert_allclose(run.plan, own.plan)
+    bad, _ = dagger_run(SEED, ticks, Scripted(0.3, 0.8), beta=0.0)
+    assert bad.route is not None and bad.route.shape == own.route.shape
+    assert np.abs(bad.route - own.route).max() > 0.1  # the route from where the bad policy took the robot
+
+
 def test_dagger_synth_writes_a_dataset(tmp_path: Path) -> None:
     import argparse
 
@@ -322,6 +341,7 @@ def test_dagger_synth_writes_a_dataset(tmp_path: Path) -> None:
     ds = Dataset.open(tmp_path / "d")
     assert len(ds.ids) == 1
     assert ds.manifest.provenance["dagger"]["beta"] == 0.25
+    assert ds.trajectory(ds.ids[0]).route is not None  # trainable with data.goal=planner (the default model's)
 
 
 def test_dagger_aggregate_adds_train_worlds_and_keeps_held_out_splits(tmp_path: Path) -> None:

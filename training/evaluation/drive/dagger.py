@@ -26,9 +26,9 @@ import numpy as np
 from training.evaluation.drive.drivers import Driver, Frame, encode_jpeg
 from training.world.env import World
 from training.world.expert import Expert
-from training.world.local_goal import polar_plan_goal
+from training.world.local_goal import ROUTE_STEP_M, polar_plan_goal, resample, route_planner
 from training.world.robot import LOG_HZ
-from training.world.run import RunResult
+from training.world.run import PLAN_LOOKAHEAD_M, ROUTE_MAX_M, RunResult, _to_robot
 from training.world.scene import WorldConfig
 
 log = logging.getLogger(__name__)
@@ -45,7 +45,11 @@ def dagger_run(seed: int, ticks: int, driver: Driver, beta: float, *, lookahead_
     # The mixture's coin: its own stream, so the world and the expert draw exactly what they would otherwise.
     coin = np.random.default_rng(np.random.SeedSequence([int(seed), 0xDA66E2]))
     driver.start(f"dagger{seed}")
-    odom, labels, executed, gt, frames = [], [], [], [], []
+    # The planner's route per tick, logged as run_world logs it: the `planner` goal the policy trains on is
+    # read off it (a run without it cannot be trained on with data.goal=planner).
+    planner = route_planner(world)
+    arclengths = np.arange(int(round(ROUTE_MAX_M / ROUTE_STEP_M)) + 1) * ROUTE_STEP_M
+    odom, labels, executed, gt, frames, far, routes = [], [], [], [], [], [], []
     by_policy = 0
     for k in range(ticks):
         odom.append(world.odom_pose)
@@ -53,6 +57,8 @@ def dagger_run(seed: int, ticks: int, driver: Driver, beta: float, *, lookahead_
         rgb = world.render()
         frames.append(rgb)
         label = expert.act()  # the expert's command in this very state (also keeps its goal bookkeeping)
+        far.append(expert.goal.copy())
+        routes.append(resample(planner.polyline(gt[-1][:2], expert.goal), arclengths))
         goal = polar_plan_goal(world, world.gt_pose, expert.goal, lookahead_m)
         plan = driver.frame(Frame(t=k / LOG_HZ, jpeg=encode_jpeg(rgb) if driver.vision else None, slot=k, goal=goal))
         use_expert = plan is None or coin.random() < beta
@@ -62,11 +68,13 @@ def dagger_run(seed: int, ticks: int, driver: Driver, beta: float, *, lookahead_
         executed.append(cmd)
         world.step(*cmd)
     wl = world.log
+    gt_arr, route_world = np.asarray(gt), np.asarray(routes)  # (T, 3), (T, K, 2) world frame
     run = RunResult(
         seed=int(seed), limits=world.limits, t=np.arange(ticks) / LOG_HZ, odom=np.asarray(odom),
         cmd=np.asarray(labels, np.float64), gt=np.asarray(gt), hi_t=np.asarray(wl.t), hi_odom=np.asarray(wl.odom),
         hi_odom_vel=np.asarray(wl.odom_vel), hi_cmd=np.asarray(wl.cmd, np.float64), frames=np.stack(frames),
-        segmentation=None, collisions=world.collisions, stats=expert.stats,
+        segmentation=None, collisions=world.collisions, stats=expert.stats, far_goal=np.asarray(far),
+        route=_to_robot(gt_arr, route_world), plan=route_world[:, int(round(PLAN_LOOKAHEAD_M / ROUTE_STEP_M))].copy(),
     )  # fmt: skip
     stats = {"policy_ticks": by_policy, "ticks": ticks, "beta": beta,
              "executed": np.asarray(executed, np.float64)}
