@@ -54,7 +54,7 @@ def _variant(root: Path, out: Path, overrides: list[str]) -> tuple[Callable[[], 
         None,
         [
             f"data.root={root}",
-            f"run.out_dir={out}",
+            f"run.dir={out}",
             "run.device=cpu",
             "data.val_split=null",
             f"optim.batch_size={BATCH}",

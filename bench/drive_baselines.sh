@@ -15,11 +15,11 @@ SMALL=(model.encoder.backbone=small model.encoder.small_width=4 model.encoder.em
        model.encoder.n_heads=2 model.encoder.ff_dim=32)
 QUICK=(optim.epochs=2 optim.batch_size=8 data.curate=false model.head_hidden=32 run.seed=0)
 # 2. random-frozen: the same sizes, encoder never trained.
-"$BIN/vanp-train" downstream --config training/configs/downstream-cpu.yaml data.path="$DATA" run.out_dir="$OUT/runs" \
+"$BIN/vanp-train" downstream --config training/configs/downstream-cpu.yaml data.root="$DATA" run.runs_dir="$OUT/runs" \
     run.name=random-frozen model.init=random model.mode=frozen "${SMALL[@]}" "${QUICK[@]}"
 "$BIN/vanp-export" --checkpoint "$OUT/runs/random-frozen/checkpoints/policy.safetensors" --data "$DATA" \
     --out "$OUT/random-frozen"
 # 3. learned goal-only policy (checkpoint).
-"$BIN/vanp-train" downstream --config training/configs/downstream-goal-only.yaml data.path="$DATA" \
-    run.out_dir="$OUT/runs" run.name=goal-only "${QUICK[@]}"
+"$BIN/vanp-train" downstream --config training/configs/downstream-goal-only.yaml data.root="$DATA" \
+    run.runs_dir="$OUT/runs" run.name=goal-only "${QUICK[@]}"
 echo "built: $OUT/vanp-frozen $OUT/random-frozen $OUT/runs/goal-only/checkpoints/policy.safetensors"

@@ -4,12 +4,18 @@
 builds the dataclass tree, converting each value to the field's annotated type, and raises
 :class:`~training.errors.ConfigError` naming the key for unknown keys or bad values. The resolved
 config is what goes into run directories and checkpoints (:func:`to_dict`).
+
+Renamed keys keep working: a config class lists ``RENAMED = {"old.key": "new.key"}`` and
+:func:`migrate_keys` moves an old key to its new name with a one-line warning, in a YAML file, in
+``key=value`` overrides and in a run's saved config (``from_dict`` migrates, so ``--resume`` and old run
+directories and checkpoints load). Old and new key in the same source is a :class:`ConfigError`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import types
 import typing
 from pathlib import Path
@@ -19,16 +25,88 @@ from training.errors import ConfigError
 
 T = TypeVar("T")
 
+log = logging.getLogger(__name__)
+
+
+def renamed_keys(cls: Any) -> dict[str, str]:
+    """``{old dotted key: new dotted key}`` of config class ``cls`` (its ``RENAMED`` class attribute)."""
+    return dict(getattr(cls, "RENAMED", {}))
+
+
+def _pop_path(data: dict[str, Any], parts: list[str]) -> tuple[bool, Any]:
+    node = data
+    for p in parts[:-1]:
+        node = node.get(p)
+        if not isinstance(node, dict):
+            return False, None
+    if parts[-1] not in node:
+        return False, None
+    return True, node.pop(parts[-1])
+
+
+def _has_path(data: dict[str, Any], parts: list[str]) -> bool:
+    node: Any = data
+    for p in parts:
+        if not isinstance(node, dict) or p not in node:
+            return False
+        node = node[p]
+    return True
+
+
+def migrate_keys(cls: Any, data: dict[str, Any], source: str = "config") -> dict[str, Any]:
+    """Rename ``cls``'s old keys in nested ``data`` (in place) to their new names, warning once per key.
+
+    ``source`` names where the keys came from (a file, "overrides", a checkpoint) in the warning and in
+    the :class:`ConfigError` raised when the old and the new key are both present.
+    """
+    for old, new in renamed_keys(cls).items():
+        old_parts, new_parts = old.split("."), new.split(".")
+        if not _has_path(data, old_parts):
+            continue
+        if _has_path(data, new_parts):
+            raise ConfigError(f"{source}: both {old!r} (the old name) and {new!r} are set; keep only {new!r}")
+        _, value = _pop_path(data, old_parts)
+        node = data
+        for p in new_parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"{source}: {old!r} is now {new!r}, but {p!r} there is not a section")
+        node[new_parts[-1]] = value
+        log.warning("config key %s is renamed %s (%s): migrated; please use the new name", old, new, source)
+    return data
+
+
+def migrate_overrides(cls: Any, overrides: list[str]) -> list[str]:
+    """``key=value`` overrides with ``cls``'s old keys renamed (a warning each; old + new key -> ConfigError)."""
+    table = renamed_keys(cls)
+    keys = [item.split("=", 1)[0].strip().lstrip("-") for item in overrides]
+    out = []
+    for item, key in zip(overrides, keys, strict=True):
+        new = table.get(key)
+        if new is None or "=" not in item:
+            out.append(item)
+            continue
+        if new in keys:
+            raise ConfigError(f"overrides: both {key!r} (the old name) and {new!r} are set; keep only {new!r}")
+        log.warning("config key %s is renamed %s (overrides): migrated; please use the new name", key, new)
+        out.append(f"{new}={item.split('=', 1)[1]}")
+    return out
+
 
 def to_dict(cfg: Any) -> dict[str, Any]:
     """Dataclass tree -> plain JSON-able dict."""
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
-def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
-    """Build dataclass ``cls`` from a nested dict, converting to annotated types; unknown keys are errors."""
+def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "", source: str = "saved config") -> T:
+    """Build dataclass ``cls`` from a nested dict, converting to annotated types; unknown keys are errors.
+
+    At the top level (``prefix == ""``) old key names are migrated first (:func:`migrate_keys`, on a copy).
+    """
     if not isinstance(data, dict):
         raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {type(data).__name__}")
+    if not prefix and renamed_keys(cls):
+        data = migrate_keys(cls, json.loads(json.dumps(data, default=str)), source)
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - names)
@@ -97,6 +175,16 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
             raise ConfigError(f"{key}: expected a string, got {value!r}")
         return str(value)
     return value
+
+
+def config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """``["key: old (checkpoint) vs new (now)", ...]`` for the leaves where two config dicts differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[str] = []
+        for k in sorted(set(a) | set(b)):
+            out += config_diff(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [f"{prefix.rstrip('.')}: {a!r} (checkpoint) vs {b!r} (now)"]
 
 
 def _parse_scalar(text: str) -> Any:
@@ -172,6 +260,7 @@ def print_config(cfg: Any) -> None:
 
 
 def load_config(cls: type[T], path: Path | str | None = None, overrides: list[str] | None = None) -> T:
-    """File + overrides -> dataclass ``cls``."""
-    data = apply_overrides(read_config_file(path), list(overrides or []))
+    """File + overrides -> dataclass ``cls`` (old key names in either migrated, with a warning)."""
+    data = migrate_keys(cls, read_config_file(path), f"config file {path}" if path is not None else "config")
+    data = apply_overrides(data, migrate_overrides(cls, list(overrides or [])))
     return from_dict(cls, data)

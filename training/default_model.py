@@ -84,18 +84,34 @@ QUICK = Plan(
 )  # fmt: skip
 
 
+# Keys added to the configs after the stage digests were first defined, with the value they then had in
+# effect: such a key enters a stage's digest only when set to something else (a renamed key enters under
+# its old name, the config's RENAMED table read backwards), so the digest of a committed build.json keeps
+# its meaning across renames.
+_ADDED_KEYS = {"pretext": {"run.runs_dir": "runs"}, "downstream": {"run.dir": None}}
+
+
 def stage_config(cfg: Any) -> dict[str, Any]:
-    """A training config as its stage digest sees it: ``to_dict``, less downstream's ``run.save_every``.
+    """A training config as its stage digest sees it: ``to_dict`` in the digest's key names, less
+    downstream's ``run.save_every``.
 
     How often a stage checkpoints does not change its weights, so it must neither rebuild a stage nor stale
     a committed ``build.json``; downstream's ``run.save_every`` (added after ``artifacts/default`` was built)
     is left out. Pretext's has always been in its digest and stays (the full plan keeps the default, 0).
     """
-    from training.config import to_dict
+    from training.config import renamed_keys, to_dict
     from training.downstream.config import DownstreamConfig
 
     d = to_dict(cfg)
-    if isinstance(cfg, DownstreamConfig):
+    stage = "downstream" if isinstance(cfg, DownstreamConfig) else "pretext"
+    for key, default in _ADDED_KEYS[stage].items():
+        section, _, name = key.partition(".")
+        if d[section].get(name, default) == default:
+            d[section].pop(name, None)
+    for old, new in renamed_keys(type(cfg)).items():
+        (new_section, new_name), (old_section, old_name) = new.split("."), old.split(".")
+        d.setdefault(old_section, {})[old_name] = d[new_section].pop(new_name)
+    if stage == "downstream":
         d["run"] = {k: v for k, v in d["run"].items() if k != "save_every"}
     return d
 
@@ -182,11 +198,11 @@ def recipe(out: Path, work: Path | None = None, quick: bool = False) -> Recipe:
     # The world's config and plan logging are part of the stage's key: a changed world rebuilds the data.
     world_key = {"worlds": plan.worlds, "ticks": plan.ticks, "seed": plan.seed,
                  "world_config": asdict(WorldConfig()), "local_goal": local_goal_provenance()}
-    pre_over = [f"data.root={data}", f"run.out_dir={runs / 'pretext'}", "run.name=pretext", "run.overwrite=true",
+    pre_over = [f"data.root={data}", f"run.dir={runs / 'pretext'}", "run.name=pretext", "run.overwrite=true",
                 "run.device=cpu", f"run.seed={plan.seed}", *plan.pretext_overrides]  # fmt: skip
     pre_cfg = load_config(PretextConfig, CONFIGS / plan.pretext_config, pre_over)
     encoder = runs / "pretext" / "checkpoints" / "encoder.safetensors"
-    ds_over = [f"data.path={data}", f"run.out_dir={runs}", "run.name=policy", f"model.init=vanp:{encoder}",
+    ds_over = [f"data.root={data}", f"run.runs_dir={runs}", "run.device=cpu", "run.name=policy", f"model.init=vanp:{encoder}",
                "model.mode=frozen", "model.frames=multi", "data.goal=planner", f"run.seed={plan.seed}",
                *plan.downstream_overrides]  # fmt: skip
     ds_cfg = load_config(DownstreamConfig, CONFIGS / plan.downstream_config, ds_over)
@@ -279,7 +295,7 @@ def build_default_model(
                 aggregate_dagger, bd, nd, str(pp), beta=b, worlds=nw, ticks=plan.ticks, seed=plan.seed * 1000 + 500 + rr,
                 tag=f"dagger{rr}"),
         )  # fmt: skip
-        r_over = [*ds_over, f"data.path={next_data}", f"run.name=policy-dagger{r}"]
+        r_over = [*ds_over, f"data.root={next_data}", f"run.name=policy-dagger{r}"]
         r_cfg = load_config(DownstreamConfig, CONFIGS / plan.downstream_config, r_over)
         policy = runs / f"policy-dagger{r}" / "checkpoints" / POLICY_FILE
         d_policy = stages.run(f"dagger{r}-downstream", {"data": d_data, "config": stage_config(r_cfg)}, policy,

@@ -32,7 +32,7 @@ def test_trained_policy_beats_mean_trajectory_on_held_out_worlds(world_dataset: 
     # makes "the pipeline learns" decisive. With the planner goal (the default) this policy still beats the
     # mean by > 20 % in position MSE but not in normalized-action MSE (v: 0.25 vs 0.16 at 3 s): the goal
     # no longer gives the answer away, and whether vision makes up for it is the evaluation protocol's job.
-    common = [f"data.path={world_dataset}", f"run.out_dir={tmp_path}", "data.goal=paper", *SMALL]
+    common = [f"data.root={world_dataset}", f"run.runs_dir={tmp_path}", "data.goal=paper", *SMALL]
     policy = train_downstream(
         load_config(DownstreamConfig, None, [*common, "run.name=policy", "model.mode=frozen", "optim.epochs=30"])
     )

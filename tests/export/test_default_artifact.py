@@ -50,7 +50,7 @@ def test_default_artifact_carries_the_contract_this_code_writes() -> None:
     written = contract.to_metadata()
     assert {k: meta[k] for k in written} == written, REBUILD
     ds = recipe(Path("artifacts/default")).ds_cfg
-    assert contract.input.n_frames == ds.model.n_frames and contract.actions.horizon == ds.model.horizon
+    assert contract.input.n_frames == ds.model.n_frames and contract.actions.horizon == ds.data.n_future
     assert contract.goal.definition == "planner" and contract.goal.lookahead_m == ds.data.goal_send_m
 
 

@@ -56,7 +56,7 @@ def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def tiny_cfg(data_dir: Path, out: Path, *overrides: str) -> DownstreamConfig:
-    return load_config(DownstreamConfig, None, [f"data.path={data_dir}", f"run.out_dir={out}", *TINY, *overrides])
+    return load_config(DownstreamConfig, None, [f"data.root={data_dir}", f"run.runs_dir={out}", *TINY, *overrides])
 
 
 def save_encoder(path: Path, data_dir: Path, *, height: int | None = None, seed: int = 7) -> tuple[Path, dict]:
@@ -81,7 +81,7 @@ def save_encoder(path: Path, data_dir: Path, *, height: int | None = None, seed:
 
 
 def one_batch(cfg: DownstreamConfig) -> tuple:
-    ds = Dataset.open(cfg.data.path)
+    ds = Dataset.open(cfg.data.root)
     model, contract, _ = build_policy(cfg, dataset_contract(ds))
     idx = make_index(ds, "train", cfg, FrameCache(ds), contract, train=True)
     batch = next(iter(make_loader(idx, cfg.optim.batch_size, seed=0)))
@@ -212,7 +212,7 @@ def test_init_and_frames_build_and_train_a_step(
 
 def test_missing_imagenet_weights_say_how_to_provide_them(data_dir: Path, tmp_path: Path, capsys) -> None:
     rc = train_cli(
-        ["downstream", f"data.path={data_dir}", f"run.out_dir={tmp_path}", "model.init=imagenet",
+        ["downstream", f"data.root={data_dir}", f"run.runs_dir={tmp_path}", "model.init=imagenet",
          "model.encoder.backbone=resnet18", f"model.encoder.imagenet_weights={tmp_path}/none.pth"]
     )  # fmt: skip
     err = capsys.readouterr().err.strip()
@@ -278,7 +278,7 @@ def test_policy_checkpoint_round_trips(data_dir: Path, tmp_path: Path) -> None:
 def test_cli_trains_and_prints_the_checkpoint(data_dir: Path, tmp_path: Path, capsys) -> None:
     cfg_file = tmp_path / "c.yaml"
     cfg_file.write_text("model:\n  kind: goal-only\noptim:\n  epochs: 1\n")
-    rc = train_cli(["downstream", "--config", str(cfg_file), f"data.path={data_dir}", f"run.out_dir={tmp_path}", *TINY])
+    rc = train_cli(["downstream", "--config", str(cfg_file), f"data.root={data_dir}", f"run.runs_dir={tmp_path}", *TINY])
     out = capsys.readouterr().out.strip().splitlines()
     assert rc == 0 and Path(out[-1]).is_file()
 
@@ -295,21 +295,21 @@ def test_cli_trains_and_prints_the_checkpoint(data_dir: Path, tmp_path: Path, ca
     ],
 )
 def test_unknown_modes_exit_2_with_one_line(data_dir: Path, tmp_path: Path, capsys, override: str, needle: str) -> None:
-    rc = train_cli(["downstream", f"data.path={data_dir}", f"run.out_dir={tmp_path}", *TINY, override])
+    rc = train_cli(["downstream", f"data.root={data_dir}", f"run.runs_dir={tmp_path}", *TINY, override])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and needle in err, err
 
 
 def test_pretext_geometry_mismatch_exits_2(data_dir: Path, tmp_path: Path, capsys) -> None:
     enc_path, _ = save_encoder(tmp_path / "encoder.safetensors", data_dir, height=64)
-    rc = train_cli(["downstream", f"data.path={data_dir}", f"run.out_dir={tmp_path}", *TINY, f"model.init=vanp:{enc_path}"])
+    rc = train_cli(["downstream", f"data.root={data_dir}", f"run.runs_dir={tmp_path}", *TINY, f"model.init=vanp:{enc_path}"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1
     assert "64x126" in err and "98x126" in err and str(enc_path) in err
 
 
 def test_missing_pretext_checkpoint_exits_2(data_dir: Path, tmp_path: Path, capsys) -> None:
-    rc = train_cli(["downstream", f"data.path={data_dir}", f"run.out_dir={tmp_path}", *TINY, f"model.init=vanp:{tmp_path}/x.safetensors"])
+    rc = train_cli(["downstream", f"data.root={data_dir}", f"run.runs_dir={tmp_path}", *TINY, f"model.init=vanp:{tmp_path}/x.safetensors"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "x.safetensors" in err
 
@@ -324,7 +324,7 @@ def test_imagenet_weights_found_in_the_torchvision_cache(data_dir: Path, tmp_pat
     try:
         over = ["model.init=imagenet", "model.encoder.backbone=resnet18", "model.frames=single"]
         # not there yet: one line saying where vanp looked and how to provide the file
-        rc = train_cli(["downstream", f"data.path={data_dir}", f"run.out_dir={tmp_path}", *TINY, *over])
+        rc = train_cli(["downstream", f"data.root={data_dir}", f"run.runs_dir={tmp_path}", *TINY, *over])
         err = capsys.readouterr().err.strip()
         assert rc == 2 and len(err.splitlines()) == 1 and str(tmp_path / "hub") in err
         target = torchvision_cached_weights("resnet18")

@@ -61,7 +61,7 @@ def test_resume_after_a_kill_is_bit_identical(data_dir: Path, tmp_path: Path, mo
 
 
 def test_resume_refuses_a_missing_state_or_another_config(data_dir: Path, tmp_path: Path, capsys) -> None:  # noqa: F811
-    base = [f"data.path={data_dir}", f"run.out_dir={tmp_path}", *TINY, "model.kind=goal-only", "optim.epochs=1"]
+    base = [f"data.root={data_dir}", f"run.runs_dir={tmp_path}", *TINY, "model.kind=goal-only", "optim.epochs=1"]
     rc = train_cli(["downstream", *base, "run.name=none", "--resume"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "nothing to resume" in err and len(err.splitlines()) == 1

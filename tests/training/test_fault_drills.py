@@ -41,7 +41,7 @@ PRETEXT_ARGS = ("model.encoder.dropout=0.1", "model.action.dropout=0.1", "run.ma
 
 
 def _pretext(data: Path, out: Path, *extra: str) -> tuple[str, ...]:
-    return ("pretext", "--config", PRETEXT_TINY, f"data.root={data}", f"run.out_dir={out}", *PRETEXT_ARGS, *extra)
+    return ("pretext", "--config", PRETEXT_TINY, f"data.root={data}", f"run.dir={out}", *PRETEXT_ARGS, *extra)
 
 
 def _position(ckpt: Path) -> dict:
@@ -116,7 +116,7 @@ def downstream_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 # 36 windows / batch 8 = 4 steps per epoch, 3 epochs; a resume state after every epoch and every 3 steps
 # within one: at steps 3, 4, 6, 8, 9, 12 (mid-epoch at 3, 6, 9).
 def _downstream(data: Path, out: Path, name: str, arm: tuple[str, ...]) -> tuple[str, ...]:
-    return ("downstream", f"data.path={data}", f"run.out_dir={out}", *DOWNSTREAM_TINY, *arm, "optim.epochs=3",
+    return ("downstream", f"data.root={data}", f"run.runs_dir={out}", *DOWNSTREAM_TINY, *arm, "optim.epochs=3",
             "run.seed=4", "run.save_every=3", f"run.name={name}")
 
 

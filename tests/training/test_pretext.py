@@ -28,7 +28,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def tiny_cfg(dataset: Path, tmp_path: Path, *overrides: str) -> PretextConfig:
     return load_config(
-        PretextConfig, TINY, [f"data.root={dataset}", f"run.out_dir={tmp_path / 'run'}", *overrides]
+        PretextConfig, TINY, [f"data.root={dataset}", f"run.dir={tmp_path / 'run'}", *overrides]
     )
 
 

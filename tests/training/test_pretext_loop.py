@@ -32,7 +32,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def tiny_cfg(dataset: Path, out: Path, *overrides: str) -> PretextConfig:
-    return load_config(PretextConfig, TINY, [f"data.root={dataset}", f"run.out_dir={out}", *overrides])
+    return load_config(PretextConfig, TINY, [f"data.root={dataset}", f"run.dir={out}", *overrides])
 
 
 def metrics(run_dir: Path) -> list[dict]:
@@ -214,7 +214,7 @@ def test_ddp_two_gloo_processes_match_one_process(dataset: Path, tmp_path: Path)
     ],
 )
 def test_cli_bad_input_exits_2_with_one_line(dataset: Path, tmp_path: Path, capsys, args, needle) -> None:
-    argv = ["pretext", "--config", str(TINY), f"data.root={dataset}", f"run.out_dir={tmp_path / 'r'}", *args]
+    argv = ["pretext", "--config", str(TINY), f"data.root={dataset}", f"run.dir={tmp_path / 'r'}", *args]
     if "--resume" in args:
         argv = [a for a in argv if a != "--resume"] + ["--resume"]
     assert cli.train(argv) == 2

@@ -1,5 +1,5 @@
 # Baseline: sees no images; goal MLP on the polar goal -> head. Same optimizer and schedule (50 epochs).
-#   vanp-train downstream --config training/configs/downstream-goal-only.yaml data.path=data/sim
+#   vanp-train downstream --config training/configs/downstream-goal-only.yaml data.root=data/sim
 model:
   kind: goal-only
   goal_dim: 64

@@ -1,10 +1,10 @@
 # The paper's downstream setup: ResNet-50 ("VANP-50") + 512-d, 4-layer, 4-head history Transformer,
 # AdamW lr 5e-4, 50 epochs (end-to-end 100). Needs a GPU for reasonable times.
-#   vanp-train downstream --config training/configs/downstream-paper.yaml data.path=DIR \
+#   vanp-train downstream --config training/configs/downstream-paper.yaml data.root=DIR \
 #       model.init=vanp:runs/pretext-paper/checkpoints/encoder.safetensors model.mode=frozen
 #   ImageNet baseline: model.init=imagenet model.encoder.imagenet_weights=/path/resnet50-11ad3fa6.pth
 data:
-  path: data/scand
+  root: data/scand
   goal: paper  # the paper's local goal: the odometry position τF steps ahead (reproduction grid)
 model:
   kind: policy

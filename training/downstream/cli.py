@@ -3,8 +3,8 @@
 Examples::
 
     vanp-train downstream --config training/configs/downstream-cpu.yaml \\
-        data.path=data/world model.init=vanp:runs/pretext/checkpoints/encoder.safetensors model.mode=frozen
-    vanp-train downstream --config training/configs/downstream-goal-only.yaml data.path=data/world
+        data.root=data/world model.init=vanp:runs/pretext/checkpoints/encoder.safetensors model.mode=frozen
+    vanp-train downstream --config training/configs/downstream-goal-only.yaml data.root=data/world
 """
 
 from __future__ import annotations

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
+from training import base_config as base
 from training.errors import ConfigError
 from training.models import EncoderConfig
 
@@ -21,27 +23,23 @@ SELECT = ("best", "last")
 
 
 @dataclass
-class DataConfig:
-    """Where the windows come from."""
+class DataConfig(base.DataConfig):
+    """Where the windows come from (root, splits, n_past, n_future, curate: :mod:`training.base_config`).
 
-    path: str = "data/world"  # dataset directory (manifest.json + splits.json)
-    train_split: str = "train"
-    val_split: str = "val"  # used for model selection; "" = no validation
-    # Windows always span this many past frames, also for the single-frame policy (which sees only
-    # the last one), so single and multi are trained and scored on the same samples.
-    window_past: int = 6
+    Windows always span ``n_past`` past frames, also for the single-frame policy (which sees only the last
+    one), so single and multi are trained and scored on the same samples; ``n_future`` is the policy's τF.
+    """
+
     # The local goal (docs/training.md, "Local goal"): auto = planner on a dataset with the planner's routes
     # (the built-in world), paper on one without (older datasets); or planner | path-distance | paper | reference.
     goal: str = "auto"
     goal_horizon: tuple[int, int] = (20, 20)  # paper / reference: steps ahead, sampled in [lo, hi] in training
     goal_lookahead_m: tuple[float, float] = (3.0, 8.0)  # planner / path-distance: L, sampled in training
     goal_send_m: float = 5.0  # planner / path-distance: the L robots are told to send; validation and test use it
-    curate: bool = True  # drop static / standstill / reverse windows (see training.dataset.windows)
     cache_dir: str | None = None  # frame-cache directory; None = <dataset>/.cache
 
     def __post_init__(self) -> None:
-        if self.window_past < 1:
-            raise ConfigError(f"data.window_past must be >= 1, got {self.window_past}")
+        super().__post_init__()
         from training.dataset.windows import GOAL_CHOICES
 
         if self.goal not in GOAL_CHOICES:
@@ -60,8 +58,7 @@ class DownstreamModelConfig:
     init: str = "random"  # random | imagenet (model.encoder.imagenet_weights = local .pth) | vanp:<encoder ckpt>
     mode: str = "frozen"  # frozen: p_φ and its projection fixed | finetune: everything trains
     frames: str = "multi"  # single: last frame only (τP = 1 in the contract) | multi: τP = n_frames
-    n_frames: int = 6  # τP of the multi-frame policy
-    horizon: int = 20  # τF predicted steps
+    n_frames: int = 6  # τP of the multi-frame policy (<= data.n_past; τF is data.n_future)
     # Frozen mode: the history Transformer starts from pre-training and trains (the paper); set true to
     # freeze it as well (then only the goal MLP and the head train).
     freeze_history: bool = False
@@ -84,8 +81,8 @@ class DownstreamModelConfig:
             raise ConfigError(
                 f"model.init must be random, imagenet or vanp:<path to a pretext encoder checkpoint>, got {self.init!r}"
             )
-        if self.n_frames < 1 or self.horizon < 1:
-            raise ConfigError(f"model.n_frames and model.horizon must be >= 1, got {self.n_frames}, {self.horizon}")
+        if self.n_frames < 1:
+            raise ConfigError(f"model.n_frames must be >= 1, got {self.n_frames}")
         if self.goal_dim < 1 or self.head_hidden < 1:
             raise ConfigError("model.goal_dim and model.head_hidden must be >= 1")
 
@@ -112,18 +109,16 @@ class DownstreamModelConfig:
 
 
 @dataclass
-class OptimConfig:
-    """AdamW on MSE over normalized actions (paper: lr 5e-4; 50 epochs, end-to-end 100)."""
+class OptimConfig(base.OptimConfig):
+    """AdamW on MSE over normalized actions (paper: lr 5e-4; 50 epochs, end-to-end 100).
 
-    lr: float = 5e-4
-    weight_decay: float = 0.01
-    batch_size: int = 64
+    lr, weight_decay, batch_size, min_lr_ratio, grad_clip: :mod:`training.base_config`.
+    """
+
     # None = the paper's schedule: 100 epochs for end-to-end (random init, finetune), else 50.
     epochs: int | None = None
     max_steps: int | None = None  # stop after this many optimizer steps (tests, smoke runs)
     warmup_steps: int = 0  # linear warm-up, then cosine decay to lr * min_lr_ratio
-    min_lr_ratio: float = 0.1
-    grad_clip: float = 1.0  # max global grad norm; 0 = off
     # best: keep the weights of the epoch with the lowest validation position MSE at the full horizon
     # (mse_pos_5s for τF = 20, the reported metric); last: the last epoch's.
     select: str = "best"
@@ -132,8 +127,7 @@ class OptimConfig:
     cache_embeddings: bool = True
 
     def __post_init__(self) -> None:
-        if self.lr <= 0 or self.batch_size < 1:
-            raise ConfigError(f"optim.lr must be > 0 and optim.batch_size >= 1, got {self.lr}, {self.batch_size}")
+        super().__post_init__()
         if self.epochs is not None and self.epochs < 1:
             raise ConfigError(f"optim.epochs must be >= 1 (or null for the paper's default), got {self.epochs}")
         if self.max_steps is not None and self.max_steps < 1:
@@ -143,31 +137,32 @@ class OptimConfig:
 
 
 @dataclass
-class RunConfig:
-    """Where the run goes and how it runs."""
+class RunConfig(base.RunConfig):
+    """Where the run goes and how it runs (name, runs_dir, dir, seed, device, progress, resume, save_every:
+    :mod:`training.base_config`; the run directory is ``run.dir`` or ``<run.runs_dir>/<run.name>``).
+
+    ``run.resume`` continues from <run>/checkpoints/last.safetensors (written after every epoch and every
+    save_every steps); the result is bit-identical to the uninterrupted run: weights, optimizer, schedule,
+    batch order (mid-epoch too) and every RNG resume.
+    """
 
     name: str = "downstream"
-    out_dir: str = "runs"  # the run lands in <out_dir>/<name>/
-    seed: int = 0
     threads: int = 0  # torch intra-op threads; 0 = leave torch's default
-    device: str = "cpu"
     tensorboard: bool = True
-    progress: bool = True  # tqdm bars
     eval_batch_size: int = 256
-    # Continue from <run>/checkpoints/last.safetensors (written after every epoch and every save_every steps;
-    # CLI --resume). The result is bit-identical to the uninterrupted run: weights, optimizer, schedule, batch
-    # order (mid-epoch too) and every RNG resume.
-    resume: bool = False
-    save_every: int = 0  # optimizer steps between resume states within an epoch; 0 = after each epoch only
-
-    def __post_init__(self) -> None:
-        if self.save_every < 0:
-            raise ConfigError(f"run.save_every must be >= 0, got {self.save_every}")
 
 
 @dataclass
 class DownstreamConfig:
     """The whole downstream run."""
+
+    # Old key -> new key (training.config.migrate_keys): the names pretext and downstream now share.
+    RENAMED: ClassVar[dict[str, str]] = {
+        "data.path": "data.root",
+        "data.window_past": "data.n_past",
+        "model.horizon": "data.n_future",
+        "run.out_dir": "run.runs_dir",  # downstream's out_dir was the directory holding runs
+    }
 
     data: DataConfig = field(default_factory=DataConfig)
     model: DownstreamModelConfig = field(default_factory=DownstreamModelConfig)
@@ -175,13 +170,11 @@ class DownstreamConfig:
     run: RunConfig = field(default_factory=RunConfig)
 
     def __post_init__(self) -> None:
-        if self.model.tau_p > self.data.window_past:
+        if self.model.tau_p > self.data.n_past:
+            raise ConfigError(f"model.n_frames ({self.model.tau_p}) must be <= data.n_past ({self.data.n_past})")
+        if self.data.n_future < self.data.goal_horizon[1]:
             raise ConfigError(
-                f"model.n_frames ({self.model.tau_p}) must be <= data.window_past ({self.data.window_past})"
-            )
-        if self.model.horizon < self.data.goal_horizon[1]:
-            raise ConfigError(
-                f"data.goal_horizon {list(self.data.goal_horizon)} must not exceed model.horizon ({self.model.horizon})"
+                f"data.goal_horizon {list(self.data.goal_horizon)} must not exceed data.n_future ({self.data.n_future})"
             )
 
     @property

@@ -34,10 +34,12 @@ from torch import nn
 from export.contract import Contract, GoalSpec
 from training import faults
 from training.checkpoint import Checkpoint, git_revision, load_checkpoint, save_checkpoint
-from training.config import to_dict
+from training.config import config_diff, migrate_keys, to_dict
+from training.dataset.contract import dataset_contract
 from training.dataset.format import Dataset, atomic_write_json, manifest_sha256
 from training.dataset.loader import make_loader
 from training.dataset.windows import FrameCache, WindowConfig, WindowIndex
+from training.device import resolve_device
 from training.downstream.baselines import constant_policy, mean_trajectory
 from training.downstream.config import DownstreamConfig
 from training.errors import ConfigError, UserError
@@ -51,6 +53,7 @@ from training.evaluation.score import (
 )
 from training.models import EncoderConfig, PolicyConfig, PolicyModel, count_parameters
 from training.policy_checkpoint import policy_contract, save_policy
+from training.pretext.checkpoint import load_encoder
 from training.train_state import load_optimizer, optimizer_tensors, restore_rng, rng_tensors
 
 log = logging.getLogger(__name__)
@@ -63,14 +66,6 @@ RESUME_KIND = "downstream-state"
 # --------------------------------------------------------------------------------------------
 # Data and contract
 # --------------------------------------------------------------------------------------------
-
-
-def dataset_contract(ds: Dataset, base: Contract | None = None) -> Contract:
-    """The contract of a model trained on ``ds``: its image size, rate and action limits on top of ``base``."""
-    base = base or Contract()
-    m = ds.manifest
-    c = replace(base, input=replace(base.input, height=m.image_height, width=m.image_width, rate_hz=m.rate_hz))
-    return c.with_limits(m.action_min, m.action_max)
 
 
 def check_geometry(contract: Contract, ds: Dataset, what: str) -> None:
@@ -91,8 +86,8 @@ def make_index(ds: Dataset, split: str, cfg: DownstreamConfig, cache: FrameCache
     d = cfg.data
     lo, hi = d.goal_horizon
     wcfg = WindowConfig(
-        n_past=d.window_past,
-        n_future=cfg.model.horizon,
+        n_past=d.n_past,
+        n_future=d.n_future,
         goal_horizon=(lo, hi) if train else (hi, hi),
         goal=d.goal,
         goal_lookahead_m=d.goal_lookahead_m if train else (d.goal_send_m, d.goal_send_m),
@@ -118,10 +113,6 @@ def load_pretext_encoder(path: Path) -> tuple[dict[str, torch.Tensor], EncoderCo
     """A VANP pretext encoder checkpoint -> (state with ``frame_encoder.*``/``history.*``, sizes, contract)."""
     if not path.is_file():
         raise UserError(f"model.init: pretext encoder checkpoint {path} does not exist")
-    try:
-        from training.pretext.loop import load_encoder
-    except ImportError as exc:  # the pretext package is an optional piece of this install
-        raise UserError(f"model.init=vanp:{path} needs training.pretext ({exc})") from None
     state, enc_cfg, contract = load_encoder(path)
     return dict(state), enc_cfg, contract
 
@@ -218,7 +209,7 @@ def build_policy(cfg: DownstreamConfig, contract: Contract) -> tuple[PolicyModel
     pcfg = PolicyConfig(
         encoder=enc_cfg,
         n_frames=mc.tau_p,
-        horizon=mc.horizon,
+        horizon=cfg.data.n_future,
         goal_dim=mc.goal_dim,
         head_hidden=mc.head_hidden,
         use_images=mc.uses_images,
@@ -264,7 +255,7 @@ def training_step(
     opt: torch.optim.Optimizer,
     grad_clip: float,
     embeddings: torch.Tensor | None = None,
-    device: str = "cpu",
+    device: torch.device | str = "cpu",
 ) -> float:
     """One MSE step on a loader batch; frames are the last ``tau_p`` of the window.
 
@@ -353,11 +344,12 @@ def _restore_state(path: Path, cfg: DownstreamConfig, model: nn.Module, opt: tor
                    sched: Any) -> tuple[Position, list[dict[str, float]], dict[str, Any]]:
     """Load :func:`_save_state`'s file into the freshly built run -> (position, history, best)."""
     ckpt = load_checkpoint(path, kind=RESUME_KIND)
-    saved, now = ckpt.config.get("identity", {}), _resume_identity(cfg)
+    # The identity of a run written under the old key names reads in the new ones (the run section moved out).
+    saved = migrate_keys(DownstreamConfig, dict(ckpt.config.get("identity", {})), f"resume state {path}")
+    saved.pop("run", None)
+    now = _resume_identity(cfg)
     if saved != now:
-        from training.pretext.loop import _config_diff
-
-        diff = _config_diff(saved, now)
+        diff = config_diff(saved, now)
         raise UserError(f"{path} was written by a different config: {'; '.join(diff[:4])}")
     st, ex = ckpt.state, ckpt.extra
     model.load_state_dict({k[6:]: v for k, v in st.items() if k.startswith("model.")}, strict=True)
@@ -395,8 +387,8 @@ def epoch_batches(loader: Any, index: WindowIndex, seed: int, light: bool, skip:
 
 
 def run_dir_of(cfg: DownstreamConfig) -> Path:
-    """``<run.out_dir>/<run.name>``."""
-    return Path(cfg.run.out_dir) / cfg.run.name
+    """The run directory: ``run.dir`` or ``<run.runs_dir>/<run.name>`` (:class:`training.base_config.RunConfig`)."""
+    return cfg.run.run_dir
 
 
 def train_downstream(cfg: DownstreamConfig) -> Path:
@@ -406,11 +398,11 @@ def train_downstream(cfg: DownstreamConfig) -> Path:
         torch.set_num_threads(cfg.run.threads)
     torch.manual_seed(cfg.run.seed)
     np.random.seed(cfg.run.seed)  # noqa: NPY002 - torch/numpy internals that read the global state
-    device = cfg.run.device
-    run_dir = run_dir_of(cfg)
+    device = resolve_device(cfg.run.device)
+    run_dir = cfg.run.run_dir
     (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
 
-    ds = Dataset.open(cfg.data.path)
+    ds = Dataset.open(cfg.data.root)
     cache = FrameCache(ds, Path(cfg.data.cache_dir) if cfg.data.cache_dir else None)
     base = dataset_contract(ds)
     model, contract, init_info = build_policy(cfg, base)
@@ -447,7 +439,7 @@ def train_downstream(cfg: DownstreamConfig) -> Path:
         embeddings = frame_embeddings(model, train_idx, frames, cfg.run.eval_batch_size, device, cfg.run.progress)
 
     # Selection metric: validation position MSE at the full horizon (mse_pos_5s for τF = 20).
-    select_key = f"mse_pos_{horizon_labels(cfg.model.horizon, contract.dt)[-1][1]}"
+    select_key = f"mse_pos_{horizon_labels(cfg.data.n_future, contract.dt)[-1][1]}"
     resume_path = run_dir / "checkpoints" / RESUME_FILE
     if cfg.run.resume and not resume_path.is_file():
         raise UserError(f"nothing to resume: {resume_path} does not exist")
@@ -539,7 +531,7 @@ def train_downstream(cfg: DownstreamConfig) -> Path:
     resolved["model"]["encoder"] = to_dict(model.cfg.encoder)  # the sizes actually built (vanp: from the ckpt)
     provenance = {
         "git": git_revision(),
-        "dataset": str(Path(cfg.data.path).resolve()),
+        "dataset": str(Path(cfg.data.root).resolve()),
         "dataset_manifest_sha256": manifest_sha256(ds.root),
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "torch": torch.__version__,

@@ -178,7 +178,7 @@ def load_frame_encoder(spec: str) -> tuple[str, torch.nn.Module, bool]:
 
         fe = FrameEncoder(EncoderConfig(backbone=backbone, imagenet_weights=weights), InputSpec())
         return label, fe.eval(), True
-    from training.pretext.loop import load_encoder
+    from training.pretext.checkpoint import load_encoder
 
     state, enc, contract = load_encoder(arg)
     fe = FrameEncoder(enc, contract.input)

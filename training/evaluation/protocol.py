@@ -166,7 +166,7 @@ def _pretext(cell: Cell, d: Path, runner: CellRunner, resume: bool) -> dict[str,
     c = cell.config
     data = runner.result("world-train")["metrics"]["data"]  # type: ignore[index]
     last = d / "run" / "checkpoints" / "last.safetensors"
-    over = [f"data.root={data}", f"run.out_dir={d / 'run'}", "run.device=cpu", f"run.seed={c['seed']}",
+    over = [f"data.root={data}", f"run.dir={d / 'run'}", "run.device=cpu", f"run.seed={c['seed']}",
             "run.progress=false", *c["overrides"], "run.resume=true" if resume and last.is_file() else "run.overwrite=true"]  # fmt: skip
     cfg = load_config(PretextConfig, CONFIGS / c["config"], over)
     run = train_pretext(cfg)
@@ -194,7 +194,7 @@ def _downstream(cell: Cell, d: Path, runner: CellRunner, resume: bool) -> dict[s
         "random-frozen-history": [f"model.init=vanp:{pre_run / 'encoder-init.safetensors'}", "model.freeze_history=true"],
     }[arm]
     resumable = resume and (d / arm / "checkpoints" / RESUME_FILE).is_file()
-    over = [f"data.path={data}", f"run.out_dir={d}", f"run.name={arm}", f"run.seed={c['seed']}", "run.progress=false",
+    over = [f"data.root={data}", f"run.runs_dir={d}", f"run.name={arm}", f"run.seed={c['seed']}", "run.progress=false",
             "model.mode=frozen", "model.frames=multi", *c["overrides"], *arm_over, f"run.resume={str(resumable).lower()}"]  # fmt: skip
     cfg = load_config(DownstreamConfig, CONFIGS / c["config"], over)
     run = train_downstream(cfg)

@@ -250,7 +250,7 @@ def _ds(cell: Cell, d: Path, runner: CellRunner, resume: bool) -> dict[str, Any]
         # random: the same architecture at VANP's initialization (the pretext run's encoder before training).
         init = [f"model.init=vanp:{ck / ('encoder-init.safetensors' if c['encoder'] == 'random' else 'encoder.safetensors')}"]
     resumable = resume and (d / "run" / "checkpoints" / RESUME_FILE).is_file()
-    over = [f"data.path={data}", f"run.out_dir={d}", "run.name=run", f"run.seed={c['seed']}", "run.progress=false",
+    over = [f"data.root={data}", f"run.runs_dir={d}", "run.name=run", f"run.seed={c['seed']}", "run.progress=false",
             f"model.mode={c['mode']}", f"model.frames={c['frames']}", *c["overrides"], *c["extra"], *init,
             f"run.resume={str(resumable).lower()}"]  # fmt: skip
     cfg = load_config(DownstreamConfig, CONFIGS / c["config"], over)

@@ -10,7 +10,9 @@ expectations that a dataset must meet.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
+from training import base_config as base
 from training.errors import ConfigError
 from training.models import EncoderConfig
 
@@ -19,15 +21,9 @@ OBJECTIVES = ("vicreg", "barlowtwins")
 
 
 @dataclass
-class DataConfig:
-    """Which dataset and which windows."""
+class DataConfig(base.DataConfig):
+    """Which dataset and which windows (root, splits, n_past, n_future, curate: :mod:`training.base_config`)."""
 
-    root: str = "data/sim"  # dataset directory (manifest.json, splits.json)
-    train_split: str = "train"
-    val_split: str | None = "val"  # held-out split for the per-epoch validation loss; None = no validation
-    n_past: int = 6  # τP history frames
-    n_future: int = 20  # τF future actions; the goal image is frame t + τF
-    curate: bool = True  # drop static / standstill / reverse windows (training.dataset.windows)
     num_workers: int = 0  # DataLoader worker processes (batches are assembled from a memmap: cheap)
     # Expectations on the dataset (None = accept what the manifest says). A mismatch is refused.
     image_height: int | None = None  # pixels
@@ -35,10 +31,7 @@ class DataConfig:
     rate_hz: float | None = None  # frame cadence
 
     def __post_init__(self) -> None:
-        if self.n_past < 1 or self.n_future < 1:
-            raise ConfigError(
-                f"data.n_past and data.n_future must be >= 1, got {self.n_past}, {self.n_future}"
-            )
+        super().__post_init__()
         if self.num_workers < 0:
             raise ConfigError(f"data.num_workers must be >= 0, got {self.num_workers}")
 
@@ -157,10 +150,9 @@ class AugmentConfig:
 
 
 @dataclass
-class OptimConfig:
-    """AdamW with linear warm-up and cosine decay, per optimizer step."""
+class OptimConfig(base.OptimConfig):
+    """AdamW with linear warm-up and cosine decay, per optimizer step (shared fields: :mod:`training.base_config`)."""
 
-    lr: float = 5e-4  # peak learning rate (paper)
     min_lr_ratio: float = 0.01  # cosine floor, as a fraction of lr
     weight_decay: float = 0.03  # on weight matrices/kernels only (not biases, norms, tokens)
     betas: tuple[float, float] = (0.9, 0.999)
@@ -173,6 +165,7 @@ class OptimConfig:
     grad_clip: float = 1.0  # max global gradient norm; 0 = off
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.lr <= 0 or self.epochs < 1 or self.accumulate < 1:
             raise ConfigError("optim.lr must be > 0 and optim.epochs, optim.accumulate >= 1")
         if self.batch_size < 2:
@@ -215,24 +208,21 @@ class StopConfig:
 
 
 @dataclass
-class RunConfig:
-    """Where results go and how the run behaves."""
+class RunConfig(base.RunConfig):
+    """Where results go and how the run behaves (name, runs_dir, dir, seed, device, progress, resume, save_every:
+    :mod:`training.base_config`; the run directory is ``run.dir`` or ``<run.runs_dir>/<run.name>``)."""
 
-    name: str = "pretext"  # run directory runs/<name>/ unless out_dir is set
-    out_dir: str | None = None
-    seed: int = 0
-    device: str = "auto"  # auto (cuda if available, else cpu) | cpu | cuda | cuda:N
+    name: str = "pretext"
     amp: bool = True  # bf16 autocast on CUDA; ignored on CPU (always float32 there)
     log_every: int = 10  # optimizer steps between TensorBoard / metrics.jsonl scalars
     save_every: int = 0  # optimizer steps between checkpoints; 0 = at the end of every epoch
     max_steps: int | None = (
         None  # stop after this many optimizer steps (smoke tests); the schedule is unchanged
     )
-    resume: bool = False  # continue from <run>/checkpoints/last.safetensors (CLI --resume)
     overwrite: bool = False  # allow starting fresh in a run directory that already has a checkpoint
-    progress: bool = True  # tqdm progress bar (rank 0)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.log_every < 1 or self.save_every < 0:
             raise ConfigError("run.log_every must be >= 1 and run.save_every >= 0")
         if self.max_steps is not None and self.max_steps < 1:
@@ -242,6 +232,9 @@ class RunConfig:
 @dataclass
 class PretextConfig:
     """Everything a pretext run needs."""
+
+    # Old key -> new key (training.config.migrate_keys): pretext's run.out_dir named the run directory itself.
+    RENAMED: ClassVar[dict[str, str]] = {"run.out_dir": "run.dir"}
 
     data: DataConfig = field(default_factory=DataConfig)
     model: PretextModelConfig = field(default_factory=PretextModelConfig)

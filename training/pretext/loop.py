@@ -37,13 +37,22 @@ from torch.utils.data import DataLoader, Sampler
 from export.contract import ActionSpec, Contract, GoalSpec, InputSpec, IOSpec
 from training import faults
 from training.checkpoint import Checkpoint, git_revision, load_checkpoint, save_checkpoint
-from training.config import to_dict
+from training.config import config_diff, migrate_keys, to_dict
+from training.dataset.contract import dataset_contract
 from training.dataset.format import Dataset, atomic_write_bytes, atomic_write_json, manifest_sha256
 from training.dataset.loader import WindowBatches
 from training.dataset.windows import WindowConfig, WindowIndex
+from training.device import resolve_device
 from training.errors import ConfigError, DatasetError, UserError
-from training.models import EncoderConfig
 from training.pretext.augment import Augmenter, to_device_inputs
+from training.pretext.checkpoint import (  # noqa: F401 - re-exported: the loop's checkpoint names
+    ENCODER_INIT_NAME,
+    ENCODER_KIND,
+    ENCODER_NAME,
+    LAST_NAME,
+    PRETEXT_KIND,
+    load_encoder,
+)
 from training.pretext.config import PretextConfig
 from training.pretext.distributed import (
     DistInfo,
@@ -59,13 +68,6 @@ from training.train_state import load_optimizer, optimizer_tensors, restore_rng,
 
 log = logging.getLogger(__name__)
 
-PRETEXT_KIND = "pretext"
-ENCODER_KIND = "encoder"
-LAST_NAME = "last.safetensors"
-ENCODER_NAME = "encoder.safetensors"
-# The encoder as initialized, before any pretext step: the "random encoder" baseline that starts exactly
-# where VANP started (same p_φ and history-Transformer weights), so the two differ only by pre-training.
-ENCODER_INIT_NAME = "encoder-init.safetensors"
 
 
 # --------------------------------------------------------------------------------------------
@@ -114,29 +116,20 @@ class EpochBatches(Sampler[list[int]]):
             yield batch[lo : lo + self.per_rank].tolist()
 
 
-def dataset_contract(ds: Dataset, cfg: PretextConfig) -> Contract:
+def pretext_contract(ds: Dataset, cfg: PretextConfig) -> Contract:
     """The contract of a run: geometry, rate and action limits from the manifest; τP, τF, d from the config.
 
     Raises :class:`ConfigError` when the manifest does not meet the config's expectations.
     """
-    m, d = ds.manifest, cfg.data
-    expected = {
-        "data.image_height": (d.image_height, m.image_height),
-        "data.image_width": (d.image_width, m.image_width),
-        "data.rate_hz": (d.rate_hz, m.rate_hz),
-    }
-    for key, (want, got) in expected.items():
-        if want is not None and not math.isclose(float(want), float(got)):
-            raise ConfigError(
-                f"dataset {ds.root} does not match the config: its manifest says {key.split('.')[1]}={got}, "
-                f"the config expects {key}={want}"
-            )
-    return Contract(
-        input=InputSpec(n_frames=d.n_past, height=m.image_height, width=m.image_width, rate_hz=m.rate_hz),
-        actions=ActionSpec(horizon=d.n_future, action_min=m.action_min, action_max=m.action_max),
+    d = cfg.data
+    base = Contract(
+        input=InputSpec(n_frames=d.n_past),
+        actions=ActionSpec(horizon=d.n_future),
         goal=GoalSpec(horizon_steps=d.n_future),
         io=IOSpec(embed_dim=cfg.model.encoder.embed_dim),
     )
+    expect = {"data.image_height": d.image_height, "data.image_width": d.image_width, "data.rate_hz": d.rate_hz}
+    return dataset_contract(ds, base, expect)
 
 
 def param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
@@ -147,21 +140,6 @@ def param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
             continue
         (no_decay if p.ndim < 2 or name.endswith((".context", ".pos")) else decay).append(p)
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-
-
-def resolve_device(name: str, dist: DistInfo) -> torch.device:
-    """``auto`` -> cuda:<local rank> when CUDA is available, else cpu."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ConfigError(f"run.device={name!r} but no CUDA device is available")
-        dev = torch.device(name if ":" in name else f"cuda:{dist.local_rank}")
-        torch.cuda.set_device(dev)
-        return dev
-    if name != "cpu":
-        raise ConfigError(f"run.device must be auto, cpu, cuda or cuda:N, got {name!r}")
-    return torch.device("cpu")
 
 
 # --------------------------------------------------------------------------------------------
@@ -207,11 +185,6 @@ class PretextRun:
         return self.cfg.optim.batch_size // self.dist.world_size
 
 
-def run_dir_of(cfg: PretextConfig) -> Path:
-    """``cfg.run.out_dir`` or ``runs/<name>``."""
-    return Path(cfg.run.out_dir) if cfg.run.out_dir else Path("runs") / cfg.run.name
-
-
 def _window_index(ds: Dataset, split: str, cfg: PretextConfig, contract: Contract) -> WindowIndex:
     n, f = cfg.data.n_past, cfg.data.n_future
     wcfg = WindowConfig(n_past=n, n_future=f, goal_horizon=(f, f), curate=cfg.data.curate)
@@ -221,7 +194,7 @@ def _window_index(ds: Dataset, split: str, cfg: PretextConfig, contract: Contrac
 def build_run(cfg: PretextConfig, dist: DistInfo | None = None) -> PretextRun:
     """Open data, build model and optimizer, and (with ``run.resume``) restore the last checkpoint."""
     dist = dist or DistInfo()
-    device = resolve_device(cfg.run.device, dist)
+    device = resolve_device(cfg.run.device, dist.local_rank)
     o = cfg.optim
     if (
         o.batch_size % (dist.world_size * o.accumulate) != 0
@@ -233,7 +206,7 @@ def build_run(cfg: PretextConfig, dist: DistInfo | None = None) -> PretextRun:
         )
     if o.batch_size // o.accumulate < 2:
         raise ConfigError("each (gathered) micro-batch needs >= 2 samples for VICReg statistics")
-    run_dir = run_dir_of(cfg)
+    run_dir = cfg.run.run_dir
     last = run_dir / "checkpoints" / LAST_NAME
     if cfg.run.resume and not last.is_file():
         raise UserError(f"nothing to resume: checkpoint {last} does not exist")
@@ -244,7 +217,7 @@ def build_run(cfg: PretextConfig, dist: DistInfo | None = None) -> PretextRun:
         )
 
     ds = Dataset.open(cfg.data.root)
-    contract = dataset_contract(ds, cfg)
+    contract = pretext_contract(ds, cfg)
     # Rank 0 decodes the frame cache first; the others then find it on disk.
     if dist.is_main:
         index = _window_index(ds, cfg.data.train_split, cfg, contract)
@@ -462,19 +435,10 @@ def save_encoder(run: PretextRun, name: str, config: dict[str, Any] | None = Non
     )
 
 
-def _config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        out: list[str] = []
-        for k in sorted(set(a) | set(b)):
-            out += _config_diff(a.get(k), b.get(k), f"{prefix}{k}.")
-        return out
-    return [] if a == b else [f"{prefix.rstrip('.')}: {a!r} (checkpoint) vs {b!r} (now)"]
-
-
 def _restore(run: PretextRun, path: Path) -> None:
     """Load model, optimizer, position from ``last.safetensors``; refuse another config or dataset."""
     ckpt = load_checkpoint(path, kind=PRETEXT_KIND)
-    saved = dict(ckpt.config.get("pretext", {}))
+    saved = migrate_keys(PretextConfig, dict(ckpt.config.get("pretext", {})), f"checkpoint {path}")
     now = to_dict(run.cfg)
     # The run section, the dataset's location and the worker count may change; the dataset itself may not
     # (checked by its manifest hash below).
@@ -482,7 +446,7 @@ def _restore(run: PretextRun, path: Path) -> None:
         d.pop("run", None)
         d.get("data", {}).pop("root", None)
         d.get("data", {}).pop("num_workers", None)
-    diff = _config_diff(saved, now)
+    diff = config_diff(saved, now)
     if diff:
         raise UserError(f"checkpoint {path} was written by a different config: {'; '.join(diff[:4])}")
     sha = ckpt.provenance.get("dataset_manifest_sha256")
@@ -503,25 +467,6 @@ def _restore(run: PretextRun, path: Path) -> None:
     if run.stopped and run.stopped.startswith("step_budget"):
         run.stopped = None  # the budget (run.max_steps) may be raised on resume; a criterion's stop is final
     log.info("resumed %s at step %d (epoch %d, batch %d)", path, run.step, run.epoch, run.step_in_epoch)
-
-
-def load_encoder(path: Path | str) -> tuple[dict[str, torch.Tensor], EncoderConfig, Contract]:
-    """Read a pretext ``encoder.safetensors`` (or a run / checkpoints directory holding one).
-
-    Returns the state dict (keys ``frame_encoder.*`` / ``history.*`` as in PolicyModel), the
-    EncoderConfig it was built with and the contract it was trained under. Other kinds are refused.
-    """
-    p = Path(path)
-    for cand in (p / "checkpoints" / ENCODER_NAME, p / ENCODER_NAME):
-        if p.is_dir() and cand.is_file():
-            p = cand
-            break
-    ckpt = load_checkpoint(p, kind=ENCODER_KIND)
-    try:
-        enc = EncoderConfig(**ckpt.config["encoder"])
-    except (KeyError, TypeError) as exc:
-        raise UserError(f"encoder checkpoint {p} has no valid config['encoder'] ({exc})") from None
-    return ckpt.state, enc, ckpt.contract_obj()
 
 
 # --------------------------------------------------------------------------------------------
