@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from export.contract import Contract
-from training.errors import DatasetError, UserError
+from export.errors import ExportError
 
 log = logging.getLogger(__name__)
 
@@ -90,14 +90,14 @@ def load_windows(data_dir: Path, contract: Contract, split: str, n: int) -> Wind
     ds = Dataset.open(data_dir)
     m = ds.manifest
     if (m.image_height, m.image_width) != (contract.input.height, contract.input.width):
-        raise DatasetError(
+        raise ExportError(
             f"{data_dir}: frames are {m.image_height}x{m.image_width} but the model takes "
             f"{contract.input.height}x{contract.input.width} (contract input.height x input.width)"
         )
     tf = contract.actions.horizon
     h = min(contract.goal.horizon_steps, tf)
     cfg = WindowConfig(n_past=contract.input.n_frames, n_future=tf, goal_horizon=(h, h))
-    index = WindowIndex(ds, split, cfg, contract.actions)  # DatasetError names an unknown or empty split
+    index = WindowIndex(ds, split, cfg, contract.actions)  # training's DatasetError names an unknown or empty split
     picks = sorted({int(i) for i in np.linspace(0, len(index) - 1, min(n, len(index))).round()})
     batch = index.batch(np.asarray(picks))
     return Windows(
@@ -200,7 +200,7 @@ class Checker:
         try:
             return session(path, self.threads)
         except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types
-            raise UserError(f"onnxruntime cannot load {path.name}: {str(exc).splitlines()[0]}") from None
+            raise ExportError(f"onnxruntime cannot load {path.name}: {str(exc).splitlines()[0]}") from None
 
     def policy(self, path: Path) -> bool:
         """fp32 ``policy.onnx`` vs PyTorch (≤ 1e-4) and batch 5 vs 5 x batch 1 (≤ 1e-5)."""

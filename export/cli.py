@@ -111,10 +111,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    from training.errors import UserError
+    from export.errors import ExportCheckError, ExportError
+    from training.errors import UserError  # the checkpoint and dataset readers are training's
 
     try:
-        from export.onnx_export import ExportCheckError, export_artifact
+        from export.onnx_export import export_artifact
 
         rep = export_artifact(
             args.checkpoint,
@@ -133,14 +134,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ExportCheckError as exc:
         print(f"vanp-export: {exc}", file=sys.stderr)
         return 1
-    except (UserError, ContractError) as exc:
+    except (ExportError, UserError, ContractError) as exc:
         print(f"vanp-export: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("vanp-export: interrupted", file=sys.stderr)
         return 130
     except OSError as exc:
-        from training.durable import EXIT_DISK_FULL, disk_full_message, is_disk_full
+        from export.atomic import EXIT_DISK_FULL, disk_full_message, is_disk_full
 
         if not is_disk_full(exc):
             raise

@@ -29,7 +29,7 @@ import onnx
 import torch
 from torch import nn
 
-from export import checks, report
+from export import atomic, checks, faults, report
 from export.contract import (
     CONFIG_SHA256_KEY,
     ENCODER_FILE,
@@ -49,18 +49,13 @@ from export.contract import (
     Contract,
     cpu_class,
 )
-from training import durable, faults
-from training.errors import UserError
+from export.errors import ExportCheckError, ExportError
 
 log = logging.getLogger(__name__)
 
 # The artifact's file names are the contract's (export.contract: POLICY_FILE ... REPORT_MD), shared with the service.
 # Files whose presence marks a directory as a vanp artifact that a new export may replace.
 ARTIFACT_MARKERS = (POLICY_FILE, REPORT_JSON)
-
-
-class ExportCheckError(UserError):
-    """An exported graph failed a check (parity, batch invariance, checker); nothing was written."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -228,9 +223,9 @@ def _load(checkpoint: Path) -> tuple[nn.Module, Contract, Any]:
 
     model, contract, ckpt = load_policy(checkpoint)
     if not model.cfg.use_images:
-        raise UserError(f"{checkpoint}: a goal-only baseline has no image path; only image policies are exported")
+        raise ExportError(f"{checkpoint}: a goal-only baseline has no image path; only image policies are exported")
     if contract.io.embed_dim != model.cfg.encoder.embed_dim:
-        raise UserError(
+        raise ExportError(
             f"{checkpoint}: contract io.embed_dim={contract.io.embed_dim} but the model's embed_dim is "
             f"{model.cfg.encoder.embed_dim}"
         )
@@ -253,18 +248,18 @@ def _warn_on_other_limits(data_dir: Path, contract: Contract) -> None:
 def _prepare_out_dir(out_dir: Path) -> None:
     if out_dir.exists():
         if not out_dir.is_dir():
-            raise UserError(f"--out {out_dir} exists and is not a directory")
+            raise ExportError(f"--out {out_dir} exists and is not a directory")
         if any(out_dir.iterdir()) and not any((out_dir / m).exists() for m in ARTIFACT_MARKERS):
-            raise UserError(f"--out {out_dir} is a non-empty directory that is not a vanp artifact; refusing to replace it")
+            raise ExportError(f"--out {out_dir} is a non-empty directory that is not a vanp artifact; refusing to replace it")
     try:
         out_dir.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise UserError(f"--out {out_dir}: cannot create its parent directory ({exc.strerror})") from None
+        raise ExportError(f"--out {out_dir}: cannot create its parent directory ({exc.strerror})") from None
 
 
 def _move_into_place(tmp: Path, out_dir: Path) -> None:
     """fsync ``tmp`` and swap it in at ``out_dir`` in one step; an older artifact there is deleted afterwards."""
-    durable.publish_dir(tmp, out_dir, fault="export")
+    atomic.publish_dir(tmp, out_dir, fault="export")
 
 
 def export_artifact(
@@ -286,12 +281,12 @@ def export_artifact(
 
     Parity windows come from ``split`` of ``data_dir`` (held out from training), int8 calibration
     windows from ``calib_split``. ``name`` overrides the contract's ``model_name``. Raises
-    :class:`~training.errors.UserError` on bad input and :class:`ExportCheckError` when a check fails;
+    :class:`~export.errors.ExportError` on bad input and :class:`ExportCheckError` when a check fails;
     in both cases ``out_dir`` is left as it was.
     """
     checkpoint, data_dir, out_dir = Path(checkpoint), Path(data_dir), Path(out_dir)
     if n_check < 1 or (int8 and n_calib < 1):
-        raise UserError(f"n_check and n_calib must be >= 1, got {n_check} and {n_calib}")
+        raise ExportError(f"n_check and n_calib must be >= 1, got {n_check} and {n_calib}")
     started = time.perf_counter()
     model, contract, ckpt = _load(checkpoint)
     if name:
@@ -347,13 +342,13 @@ def export_artifact(
 
 
 def _staging_dir(out_dir: Path) -> Path:
-    """``.NAME.tmp-PID-*`` beside ``out_dir`` (a dead exporter's leftovers are removed here); UserError if unwritable."""
+    """``.NAME.tmp-PID-*`` beside ``out_dir`` (a dead exporter's leftovers are removed here); ExportError if unwritable."""
     try:
-        return durable.staging_dir(out_dir)
+        return atomic.staging_dir(out_dir)
     except OSError as exc:
-        if durable.is_disk_full(exc):
+        if atomic.is_disk_full(exc):
             raise
-        raise UserError(f"--out {out_dir}: cannot write in {out_dir.parent} ({exc.strerror})") from None
+        raise ExportError(f"--out {out_dir}: cannot write in {out_dir.parent} ({exc.strerror})") from None
 
 
 def _export_variants(
@@ -402,6 +397,6 @@ def artifact_file(path: Path | str, variant: str = "fp32") -> Path:
     base = p if p.is_dir() else p.parent
     name = {"fp32": POLICY_FILE, "fp16": FP16_FILE, "int8": INT8_FILE}.get(variant)
     if name is None:
-        raise UserError(f"unknown variant {variant!r}: expected fp32, fp16 or int8")
+        raise ExportError(f"unknown variant {variant!r}: expected fp32, fp16 or int8")
     return base / name
 

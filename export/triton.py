@@ -19,27 +19,30 @@ camera frames with the copied ``vanp_contract.py`` (numpy only) and runs the gra
 
 Every ``config.pbtxt`` carries the contract as ``parameters`` (the same flat ``vanp.contract.*`` keys
 and JSON values as the ONNX ``metadata_props``, so ``Contract.from_metadata`` reads them back), plus
-the model's provenance. The repository is written to a temporary sibling and renamed into place.
+the model's provenance. The repository is written to a temporary sibling and swapped into place
+(:mod:`export.atomic`).
 
-Imports: stdlib, numpy, onnx and ``export.contract``; no torch, no training code.
+Imports: stdlib, numpy, onnx, ``export.contract``, ``export.atomic`` and ``export.errors``; no torch, no
+training code.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from export import atomic
 from export.contract import (
     Contract,
     ContractError,
     denormalize_actions,
 )
+from export.errors import ExportError
 
 if TYPE_CHECKING:  # onnx is imported where it is used: `vanp-export -h` and the configs need none of it
     import onnx
@@ -60,7 +63,7 @@ DEFAULT_MAX_PIXELS = 16_000_000
 _PROVENANCE_PREFIX = "vanp."
 
 
-class TritonExportError(ValueError):
+class TritonExportError(ExportError, ValueError):
     """The artifact cannot be turned into a model repository (missing file, no contract, bad option)."""
 
 
@@ -277,7 +280,7 @@ def write_model_repository(
     graph_inputs = {i.name for i in model.graph.input}
 
     try:
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+        tmp = atomic.staging_dir(out_dir)
     except OSError as exc:
         raise TritonExportError(f"--out {out_dir}: cannot write in {out_dir.parent} ({exc.strerror})") from None
     try:
@@ -303,8 +306,8 @@ def write_model_repository(
         (tmp / "README.md").write_text(_readme(name, raw_name if opts.raw else None, contract), encoding="utf-8")
         if opts.raw:
             _write_raw(tmp / raw_name, version / "model.onnx", raw_name, contract, outputs, opts, params)
-        os.chmod(tmp, 0o755)  # mkdtemp makes it private; a repository is meant to be read by a server
-        _move_into_place(tmp, out_dir)
+        os.chmod(tmp, 0o755)  # a repository is meant to be read by a server, whatever the umask
+        atomic.publish_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -343,16 +346,6 @@ def _check_out_dir(out_dir: Path) -> None:
         out_dir.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise TritonExportError(f"--out {out_dir}: cannot create its parent directory ({exc.strerror})") from None
-
-
-def _move_into_place(tmp: Path, out_dir: Path) -> None:
-    old = None
-    if out_dir.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
-        os.replace(out_dir, old / "repository")
-    os.replace(tmp, out_dir)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def _readme(name: str, raw_name: str | None, contract: Contract) -> str:

@@ -18,8 +18,8 @@ from typing import Any
 
 import torch
 
+from export.atomic import atomic_write_with
 from export.contract import Contract, ContractError
-from training.durable import atomic_write_with
 from training.errors import UserError
 
 CHECKPOINT_FORMAT = 1
@@ -45,7 +45,7 @@ class Checkpoint:
 
 
 def save_checkpoint(path: Path | str, ckpt: Checkpoint) -> Path:
-    """Write ``ckpt`` to ``path`` atomically and durably (:func:`training.durable.atomic_write_with`)."""
+    """Write ``ckpt`` to ``path`` atomically and durably (:func:`export.atomic.atomic_write_with`)."""
     from safetensors.torch import save_file
 
     path = Path(path)

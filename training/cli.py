@@ -14,8 +14,9 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from export.atomic import EXIT_DISK_FULL, disk_full_message, is_disk_full
 from export.contract import ContractError, version_string
-from training.durable import EXIT_DISK_FULL, disk_full_message, is_disk_full
+from export.errors import ExportError
 from training.errors import UserError
 
 # subcommand -> module; a module that does not import (missing optional piece) is left out of --help.
@@ -69,7 +70,7 @@ def _dispatch(prog: str, commands: dict[str, str], argv: Sequence[str] | None) -
     )
     try:
         return int(args._run(args) or 0)
-    except (UserError, ContractError) as exc:
+    except (UserError, ContractError, ExportError) as exc:
         print(f"{prog} {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from training.dataset.format import atomic_write_json
+from export.atomic import atomic_write_json
 from training.errors import UserError
 
 log = logging.getLogger(__name__)

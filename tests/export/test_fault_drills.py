@@ -1,7 +1,7 @@
 """Fault drills, export side: ``vanp-export`` SIGKILLed mid-export or out of disk never leaves an artifact
 directory that looks complete (``policy.onnx`` + ``report.json``) but is not, and a rerun works.
 
-Kills are deterministic (``VANP_FAULT_KILL``, :mod:`training.faults`); "out of disk" is RLIMIT_FSIZE in the
+Kills are deterministic (``VANP_FAULT_KILL``, :mod:`export.faults`); "out of disk" is RLIMIT_FSIZE in the
 child with SIGXFSZ ignored, so writes fail with EFBIG as they would with ENOSPC on a full disk (no root
 needed for a small tmpfs). docs/reliability.md lists the drills and their last results.
 """
@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
+from export.atomic import EXIT_DISK_FULL
 from tests.training.drill import ROOT, assert_killed, assert_ok, cli, finish, leftovers, start
-from training.durable import EXIT_DISK_FULL
 
 
 def _tree_hash(d: Path) -> str:
@@ -67,7 +67,7 @@ def test_export_sigkilled_or_out_of_disk_publishes_nothing_and_a_rerun_works(
 PUBLISHER = textwrap.dedent("""
     import sys
     from pathlib import Path
-    from training.durable import staged
+    from export.atomic import staged
     out = Path(sys.argv[1])
     with staged(out, fault="export") as tmp:  # what export_artifact's final step does
         (tmp / "policy.onnx").write_bytes(b"new graph")

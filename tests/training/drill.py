@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file
 
-from training.faults import ENV as FAULT_ENV
+from export.faults import ENV as FAULT_ENV
 
 BIN = Path(sys.executable).parent  # the venv's console scripts (vanp-train, vanp-data, vanp-export)
 ROOT = Path(__file__).resolve().parents[2]

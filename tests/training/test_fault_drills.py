@@ -1,7 +1,7 @@
 """Fault drills, training side: real ``vanp-train`` / ``vanp-data`` processes SIGKILLed mid-run or out of disk.
 
 Each kill is deterministic: the child kills itself with SIGKILL at a named point (``VANP_FAULT_KILL``,
-:mod:`training.faults`), so nothing depends on timing. After each kill the test checks what is on disk
+:mod:`export.faults`), so nothing depends on timing. After each kill the test checks what is on disk
 (the last checkpoint loads; no directory looks complete), then ``--resume`` / a rerun must finish with
 weights bit-identical (``torch.equal`` on every tensor) to an uninterrupted run with the same seed.
 docs/reliability.md lists these drills and their last results.
@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+from export.atomic import EXIT_DISK_FULL
 from tests.synthetic import make_dataset
 from tests.training.drill import (
     ROOT,
@@ -33,7 +34,6 @@ from tests.training.drill import (
 from tests.training.test_downstream import TINY as DOWNSTREAM_TINY
 from training.checkpoint import load_checkpoint
 from training.dataset.format import Dataset
-from training.durable import EXIT_DISK_FULL
 
 PRETEXT_TINY = str(ROOT / "training" / "configs" / "pretext-tiny.yaml")
 # Dropout on, augmentation on (pretext-tiny), 15 steps per epoch: 18 steps cross an epoch boundary.

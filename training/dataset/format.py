@@ -23,10 +23,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
 import re
-import shutil
-import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
@@ -35,8 +32,9 @@ from typing import Any
 
 import numpy as np
 
+from export import atomic
+from export.atomic import atomic_write_json
 from export.contract import crop_resize
-from training import durable
 from training.errors import DatasetError
 
 FORMAT_NAME = "vanp-dataset"
@@ -113,22 +111,6 @@ class Manifest:
             raise DatasetError(f"{path}: malformed manifest ({type(exc).__name__}: {exc})") from None
 
 
-# --------------------------------------------------------------------------------------------
-# Atomic file helpers
-# --------------------------------------------------------------------------------------------
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same directory, fsync and a rename
-    (:func:`training.durable.atomic_write_bytes`)."""
-    durable.atomic_write_bytes(path, data)
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    """JSON (indented, sorted keys off) written atomically."""
-    atomic_write_bytes(Path(path), (json.dumps(obj, indent=2) + "\n").encode())
-
-
 def manifest_sha256(root: Path) -> str:
     """sha256 of a dataset's manifest.json, the dataset's identity in checkpoints' provenance."""
     return hashlib.sha256((Path(root) / "manifest.json").read_bytes()).hexdigest()
@@ -201,9 +183,8 @@ def write_trajectory(
         raise DatasetError(f"trajectory {traj_id}: timestamps t must be strictly increasing")
 
     root = Path(root)
-    final = root / traj_id
-    tmp = Path(tempfile.mkdtemp(prefix=f".{traj_id}.", dir=root))
-    try:
+    # Unsynced: the trajectory lands inside a dataset that is itself published (and fsynced) as a whole.
+    with atomic.staged(root / traj_id, sync=False) as tmp:
         (tmp / "frames").mkdir()
         digest = hashlib.sha256()
         buf = io.BytesIO()
@@ -226,12 +207,6 @@ def write_trajectory(
             ebuf = io.BytesIO()
             np.savez_compressed(ebuf, **{k: np.asarray(v) for k, v in extras.items()})
             (tmp / "extras.npz").write_bytes(ebuf.getvalue())
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return TrajectoryRecord(id=traj_id, length=n, group=group, sha256=digest.hexdigest(), has_gt=has_gt, meta=meta or {})
 
 

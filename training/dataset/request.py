@@ -15,8 +15,9 @@ import argparse
 import base64
 from pathlib import Path
 
+from export.atomic import atomic_write_bytes, atomic_write_json
 from export.contract import polar_goal
-from training.dataset.format import Dataset, atomic_write_bytes, atomic_write_json
+from training.dataset.format import Dataset
 from training.errors import UserError
 
 

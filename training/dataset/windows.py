@@ -37,8 +37,9 @@ from typing import Any
 
 import numpy as np
 
+from export.atomic import atomic_write_bytes, atomic_write_with
 from export.contract import GOAL_DEFINITIONS, ActionSpec, normalize_actions, polar_goal
-from training.dataset.format import Dataset, atomic_write_bytes
+from training.dataset.format import Dataset
 from training.errors import DatasetError
 
 CURATION_REASONS = ("static", "standstill", "reverse")
@@ -106,11 +107,10 @@ class FrameCache:
 
     def _build(self, path: Path, change_path: Path, ids: list[str], total: int, h: int, w: int, verify: bool) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        os.close(fd)
-        try:
+        change = np.zeros(total, np.float32)
+
+        def fill(tmp: Path) -> None:
             mm = np.memmap(tmp, dtype=np.uint8, mode="w+", shape=(max(total, 1), h, w, 3))
-            change = np.zeros(total, np.float32)
             for tid in ids:
                 frames = self.ds.read_frames(tid, verify=verify)
                 o = self.offsets[tid]
@@ -121,10 +121,9 @@ class FrameCache:
                     change[o] = change[o + 1]
             mm.flush()
             del mm
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+
+        atomic_write_with(path, fill)
+
         import io
 
         buf = io.BytesIO()

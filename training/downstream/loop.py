@@ -31,12 +31,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from export import faults
+from export.atomic import atomic_write_json
 from export.contract import Contract, GoalSpec
-from training import faults
 from training.checkpoint import Checkpoint, git_revision, load_checkpoint, save_checkpoint
 from training.config import config_diff, migrate_keys, to_dict
 from training.dataset.contract import dataset_contract
-from training.dataset.format import Dataset, atomic_write_json, manifest_sha256
+from training.dataset.format import Dataset, manifest_sha256
 from training.dataset.loader import make_loader
 from training.dataset.windows import FrameCache, WindowConfig, WindowIndex
 from training.device import resolve_device

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from training.dataset.format import atomic_write_json
+from export.atomic import atomic_write_json
 from training.errors import UserError
 
 log = logging.getLogger(__name__)

@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Score, write the three files, print the markdown."""
-    from training.dataset.format import atomic_write_bytes, atomic_write_json
+    from export.atomic import atomic_write_bytes, atomic_write_json
     from training.errors import UserError
     from training.evaluation.plots import trajectory_figure
     from training.evaluation.report import markdown_report, resolve_checkpoint, score_checkpoints

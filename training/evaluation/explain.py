@@ -284,7 +284,7 @@ def figure(win: ExplainWindows, maps: dict[str, Any], rows: np.ndarray, path: Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from training.dataset.format import atomic_write_bytes
+    from export.atomic import atomic_write_bytes
 
     kinds = (("omega", "Grad-CAM Σω̂"), ("v", "Grad-CAM Σv̂"), ("activation", "activation"))
     ncol = len(maps) * len(kinds) + 1

@@ -53,7 +53,8 @@ def parse_checkpoints(items: list[str]) -> dict[str, str]:
 def explain_checkpoints(checkpoints: dict[str, str], data: Path | str, out: Path | str, split: str = "test",
                         windows: int = 400, rows: int = 4, n_boot: int = 2000) -> dict[str, Any]:
     """Load every checkpoint, explain the same windows, write the picture and the attention table -> report."""
-    from training.dataset.format import Dataset, atomic_write_bytes, atomic_write_json
+    from export.atomic import atomic_write_bytes, atomic_write_json
+    from training.dataset.format import Dataset
     from training.dataset.windows import FrameCache, WindowConfig, WindowIndex
     from training.errors import UserError
     from training.evaluation import explain as ex

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from export.atomic import atomic_write_bytes
 from export.contract import denormalize_actions, integrate_unicycle, polar_to_xy
-from training.dataset.format import atomic_write_bytes
 from training.evaluation.report import ScoredModel, pick_examples
 
 

@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Probe, write, print the table."""
-    from training.dataset.format import atomic_write_bytes, atomic_write_json
+    from export.atomic import atomic_write_bytes, atomic_write_json
     from training.evaluation.probes import probe_markdown, run_probes
 
     rep = run_probes(args.encoder, args.data, args.fit_split, args.eval_data, args.eval_split)

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from training.dataset.format import atomic_write_bytes, atomic_write_json
+from export.atomic import atomic_write_bytes, atomic_write_json
 from training.errors import UserError
 from training.evaluation.bootstrap import DecisionRule, clustered_reduction
 from training.evaluation.cells import Cell, CellRunner

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from training.dataset.format import atomic_write_bytes, atomic_write_json
+from export.atomic import atomic_write_bytes, atomic_write_json
 from training.errors import ConfigError, UserError
 from training.evaluation.cells import Cell, CellRunner
 from training.evaluation.protocol import CONFIGS, TEST_SEED_OFFSET

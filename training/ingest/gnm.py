@@ -16,22 +16,21 @@ from __future__ import annotations
 
 import io
 import logging
-import os
 import pickle
 import re
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from export import atomic
+from export.atomic import atomic_write_bytes
 from export.contract import ActionSpec, crop_resize, wrap_angle
 from training.dataset.format import (
     Dataset,
     DatasetWriter,
-    atomic_write_bytes,
     decode_image,
 )
 from training.errors import DatasetError, UserError
@@ -310,18 +309,11 @@ def export_gnm(
         }
         if with_vw:
             payload["vw"] = np.stack([tr.v, tr.w], axis=-1)  # (n, 2)
-        final = out / traj_id
-        tmp = Path(tempfile.mkdtemp(prefix=f".{traj_id}.", dir=out))
-        try:
+        # Atomic, unsynced as before: a GNM export is a copy of the dataset, made again after a crash.
+        with atomic.staged(out / traj_id, sync=False) as tmp:
             for i, p in enumerate(tr.frame_paths):
                 shutil.copyfile(p, tmp / f"{i}.jpg")
             (tmp / "traj_data.pkl").write_bytes(pickle.dumps(payload, protocol=4))
-            if final.exists():
-                shutil.rmtree(final)
-            os.replace(tmp, final)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
     for name in ("train", "val", "test"):
         chosen = [i for i in ds.splits.get(name, []) if i in set(ids)]
         if chosen:

@@ -22,10 +22,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from export.atomic import atomic_write_json
 from training.dataset.format import (
     Manifest,
     TrajectoryRecord,
-    atomic_write_json,
     make_splits,
     write_manifest,
     write_trajectory,

@@ -34,12 +34,13 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Sampler
 
+from export import faults
+from export.atomic import atomic_write_bytes, atomic_write_json
 from export.contract import ActionSpec, Contract, GoalSpec, InputSpec, IOSpec
-from training import faults
 from training.checkpoint import Checkpoint, git_revision, load_checkpoint, save_checkpoint
 from training.config import config_diff, migrate_keys, to_dict
 from training.dataset.contract import dataset_contract
-from training.dataset.format import Dataset, atomic_write_bytes, atomic_write_json, manifest_sha256
+from training.dataset.format import Dataset, manifest_sha256
 from training.dataset.loader import WindowBatches
 from training.dataset.windows import WindowConfig, WindowIndex
 from training.device import resolve_device

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from training import durable, faults
+from export import atomic, faults
 from training.dataset.format import Manifest, TrajectoryRecord, make_splits, write_manifest, write_trajectory
 from training.errors import UserError
 from training.world.robot import RobotLimits
@@ -167,10 +167,10 @@ def synthesize(
         raise UserError(f"--out {out}: directory is not empty (synth writes a new dataset; choose a new path)")
     # Built in a hidden sibling (.NAME.tmp-PID-*) and renamed to ``out`` once the manifest is written: a
     # killed or out-of-disk synth leaves no directory that looks like a dataset, and a rerun starts clean.
-    stage = durable.staging_dir(out)
+    stage = atomic.staging_dir(out)
     try:
         manifest = _synthesize_into(stage, worlds, ticks, seed, bags, workers, save_segmentation, progress)
-        durable.publish_dir(stage, out, fault="synth")
+        atomic.publish_dir(stage, out, fault="synth")
     finally:
         if stage.exists():
             shutil.rmtree(stage, ignore_errors=True)

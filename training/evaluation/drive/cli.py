@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
     """Build references, drive every driver through every world, write the table and pictures."""
     import numpy as np
 
-    from training.dataset.format import atomic_write_bytes, atomic_write_json
+    from export.atomic import atomic_write_bytes, atomic_write_json
     from training.evaluation.drive.drivers import CheckpointDriver, PursuitDriver
     from training.evaluation.drive.goals import expert_reference
     from training.evaluation.drive.harness import DriveConfig, drive, reference_log

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from training.dataset.format import atomic_write_bytes
+from export.atomic import atomic_write_bytes
 from training.evaluation.drive.goals import CENSORED, REACHED
 from training.evaluation.drive.harness import RunLog
 from training.world.scene import Layout

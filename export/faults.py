@@ -4,7 +4,8 @@ Off unless the environment variable ``VANP_FAULT_KILL`` is set (a test sets it f
 ``VANP_FAULT_KILL=pretext.step:7`` kills the process at ``pretext.step`` after optimizer step 7 (and the
 checkpoint that step may write), ``checkpoint.partial:4`` inside the 4th checkpoint write of the process. Several points: comma-separated. A SIGKILL is
 the real thing (no ``finally``, no atexit, no flush of unwritten buffers); the drills then check what is
-on disk and that ``--resume`` / a rerun works. Before dying the process writes one line to stderr,
+on disk and that ``--resume`` / a rerun works. Stdlib only (it sits beside :mod:`export.atomic`, whose
+writes are drill points, and is used by training and export alike). Before dying the process writes one line to stderr,
 ``vanp fault drill: SIGKILL at <point> #<n>``, so the test knows the kill came from the intended point.
 
 Points (``docs/reliability.md`` lists the drills that use them):
@@ -12,7 +13,7 @@ Points (``docs/reliability.md`` lists the drills that use them):
 - ``pretext.step`` / ``downstream.step``: after each optimizer step (and its checkpoint, if any); the count
   is the run's optimizer step, also in a resumed process;
 - ``checkpoint.partial`` / ``checkpoint.before-rename``: inside a checkpoint write (the temporary file
-  cut to half its size / complete but not renamed), see :func:`training.durable.atomic_write_with`;
+  cut to half its size / complete but not renamed), see :func:`export.atomic.atomic_write_with`;
 - ``export.stage``: after stage 1 (policy.onnx) / 2 (streaming pair) of ``vanp-export``, in its staging directory;
 - ``export.before-publish``: the ONNX artifact is complete in its staging directory, not yet in place;
 - ``synth.trajectory``: after each trajectory ``vanp-data synth`` wrote (before the manifest);

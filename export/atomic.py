@@ -1,13 +1,16 @@
 """Crash-safe writes: a file or directory is absent, its previous version, or complete -- never half-written.
 
-Every checkpoint, JSON file, dataset and exported artifact goes through these functions:
+The one atomic-write module of the project (torch-free and free of ``training``, so the torch-free side
+of ``export/`` -- the Triton repository writer -- uses it as well as training and the ONNX exporter).
+Every checkpoint, JSON file, dataset, frame cache and exported artifact goes through these functions:
 
-- :func:`atomic_write_with` / :func:`atomic_write_bytes`: write a temporary file in the target's directory,
+- :func:`atomic_write_with` / :func:`atomic_write_bytes` / :func:`atomic_write_json`: write a temporary file in the target's directory,
   ``fsync`` it, ``rename`` it over the target, ``fsync`` the directory. A reader (or a resumed run) sees
   the old file or the new one; after a power cut the new one is on disk once the call returned.
 - :func:`staging_dir` + :func:`publish_dir`: build a directory under a hidden sibling name, ``fsync``
   every file in it, then swap it into place (``renameat2(RENAME_EXCHANGE)`` where the kernel has it, so the
-  final path never goes missing; otherwise two renames).
+  final path never goes missing; otherwise two renames). ``sync=False`` skips the fsyncs for a directory
+  built inside a larger staged one (a dataset's trajectories), whose own publish fsyncs the whole tree.
 - Temporary names carry the writer's pid (``.NAME.tmp-PID-XXXX``); the next writer of the same target
   deletes those of processes that no longer exist, so a SIGKILL leaves no garbage that lives forever.
 - :func:`disk_full_message`: the one-line CLI message for ENOSPC / EFBIG / EDQUOT (exit code
@@ -19,14 +22,16 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import errno
+import json
 import os
 import re
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
-from training import faults
+from export import faults
 
 EXIT_DISK_FULL = 74  # sysexits.h EX_IOERR: not the user's input (exit 2), the machine's disk
 DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, getattr(errno, "EDQUOT", errno.ENOSPC)})
@@ -91,7 +96,7 @@ def atomic_write_with(path: Path | str, write: Callable[[Path], None], *, fault:
 
     ``fault`` names the drill points of this write (``<fault>.partial``: the temporary file is cut to half
     its size then the process is killed; ``<fault>.before-rename``: killed with the complete temporary
-    file not yet renamed), see :mod:`training.faults`.
+    file not yet renamed), see :mod:`export.faults`.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -119,6 +124,11 @@ def atomic_write_with(path: Path | str, write: Callable[[Path], None], *, fault:
 def atomic_write_bytes(path: Path | str, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically and durably."""
     atomic_write_with(path, lambda tmp: tmp.write_bytes(data))
+
+
+def atomic_write_json(path: Path | str, obj: Any) -> None:
+    """JSON (indented, keys in their order) written atomically and durably."""
+    atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 
 def staging_dir(final: Path | str) -> Path:
@@ -162,17 +172,20 @@ def _exchange(a: Path, b: Path) -> bool:
     raise OSError(err, os.strerror(err), str(a))
 
 
-def publish_dir(tmp: Path, final: Path, *, fault: str | None = None) -> None:
+def publish_dir(tmp: Path, final: Path, *, fault: str | None = None, sync: bool = True) -> None:
     """Make the complete directory ``tmp`` appear at ``final`` in one step; an older ``final`` is deleted.
 
     ``fault``: drill point ``<fault>.before-publish`` (killed with ``tmp`` complete, not yet in place).
+    ``sync=False``: no fsyncs (the caller publishes an enclosing directory durably later).
     """
     tmp, final = Path(tmp), Path(final)
-    fsync_tree(tmp)
+    if sync:
+        fsync_tree(tmp)
     if fault:
         faults.point(f"{fault}.before-publish")
     if final.exists() and not final.is_symlink() and final.is_dir() and _exchange(tmp, final):
-        fsync_dir(final.parent)
+        if sync:
+            fsync_dir(final.parent)
         shutil.rmtree(tmp, ignore_errors=True)  # tmp now holds the old version
         return
     old = None
@@ -180,19 +193,20 @@ def publish_dir(tmp: Path, final: Path, *, fault: str | None = None) -> None:
         old = Path(tempfile.mkdtemp(prefix=_temp_name(final, "old"), dir=final.parent))
         os.replace(final, old / final.name)
     os.replace(tmp, final)
-    fsync_dir(final.parent)
+    if sync:
+        fsync_dir(final.parent)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 
 
 @contextlib.contextmanager
-def staged(final: Path | str, *, fault: str | None = None) -> Iterator[Path]:
+def staged(final: Path | str, *, fault: str | None = None, sync: bool = True) -> Iterator[Path]:
     """``with staged(out) as tmp:`` build the directory in ``tmp``; published at ``out`` only on success."""
     final = Path(final)
     tmp = staging_dir(final)
     try:
         yield tmp
-        publish_dir(tmp, final, fault=fault)
+        publish_dir(tmp, final, fault=fault, sync=sync)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
