@@ -97,3 +97,17 @@ def test_a_saved_config_of_an_old_run_still_loads(caplog) -> None:
         assert from_dict(DownstreamConfig, saved) == DownstreamConfig()
     assert len(_warnings(caplog)) == 4
     assert saved["data"]["path"] == "data/sim"  # the caller's dict is left as it was
+
+
+def test_a_resume_state_written_under_the_old_names_still_resumes(caplog) -> None:
+    """``--resume`` of a downstream run started before the rename: its saved identity migrates."""
+    from training.downstream.loop import _resume_identity, identity_diff
+
+    cfg = load_config(DownstreamConfig, "downstream-cpu", ["data.root=/d"])
+    old = _resume_identity(cfg)
+    old["data"]["path"] = old["data"].pop("root")
+    old["data"]["window_past"] = old["data"].pop("n_past")
+    old["model"]["horizon"] = old["data"].pop("n_future")
+    assert identity_diff(old, cfg, "resume state x") == []
+    old["model"]["horizon"] = 12  # a changed setting is still refused, under its new name
+    assert identity_diff(old, cfg, "resume state x") == ["data.n_future: 12 (checkpoint) vs 20 (now)"]

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import json
 import logging
 import math
 import time
@@ -306,6 +307,16 @@ def _resume_identity(cfg: DownstreamConfig) -> dict[str, Any]:
     return d
 
 
+def identity_diff(saved: dict[str, Any], cfg: DownstreamConfig, source: str) -> list[str]:
+    """Where a resume state's saved identity and ``cfg``'s differ (``[]``: the state may be resumed).
+
+    An identity written under the old key names reads in the new ones (keys that moved into ``run`` drop out).
+    """
+    saved = migrate_keys(DownstreamConfig, json.loads(json.dumps(saved)), source)
+    saved.pop("run", None)
+    return config_diff(saved, _resume_identity(cfg))
+
+
 @dataclass
 class Position:
     """Where a downstream run is: the epoch being run, batches of it done, their losses, and the sampler
@@ -345,12 +356,8 @@ def _restore_state(path: Path, cfg: DownstreamConfig, model: nn.Module, opt: tor
                    sched: Any) -> tuple[Position, list[dict[str, float]], dict[str, Any]]:
     """Load :func:`_save_state`'s file into the freshly built run -> (position, history, best)."""
     ckpt = load_checkpoint(path, kind=RESUME_KIND)
-    # The identity of a run written under the old key names reads in the new ones (the run section moved out).
-    saved = migrate_keys(DownstreamConfig, dict(ckpt.config.get("identity", {})), f"resume state {path}")
-    saved.pop("run", None)
-    now = _resume_identity(cfg)
-    if saved != now:
-        diff = config_diff(saved, now)
+    diff = identity_diff(ckpt.config.get("identity", {}), cfg, f"resume state {path}")
+    if diff:
         raise UserError(f"{path} was written by a different config: {'; '.join(diff[:4])}")
     st, ex = ckpt.state, ckpt.extra
     model.load_state_dict({k[6:]: v for k, v in st.items() if k.startswith("model.")}, strict=True)

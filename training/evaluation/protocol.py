@@ -223,7 +223,7 @@ def _score(cell: Cell, d: Path, runner: CellRunner, resume: bool) -> dict[str, A
         ckpt = runner.result(dep)["metrics"]["checkpoint"]  # type: ignore[index]
         model, contract, meta = load_policy(Path(ckpt))
         # The test windows exactly as the run's validation built them (goal definition, send lookahead, curation).
-        dcfg = from_dict(DownstreamConfig, meta.config["downstream"])
+        dcfg = from_dict(DownstreamConfig, meta.config["downstream"], source=f"checkpoint {ckpt}")
         index = make_index(ds, "test", dcfg, cache, contract, train=False)
         p = predict_windows(model, index, contract.input.n_frames)
         out[arm] = trajectory_metrics(p.pred, p.target, contract.actions, contract.dt)
