@@ -1,7 +1,7 @@
 """Fault drills, training side: real ``vanp-train`` / ``vanp-data`` processes SIGKILLed mid-run or out of disk.
 
 Each kill is deterministic: the child kills itself with SIGKILL at a named point (``VANP_FAULT_KILL``,
-:mod:`training.faults`), so nothing depends on timing. After each kill the test checks what is on disk
+:mod:`export.faults`), so nothing depends on timing. After each kill the test checks what is on disk
 (the last checkpoint loads; no directory looks complete), then ``--resume`` / a rerun must finish with
 weights bit-identical (``torch.equal`` on every tensor) to an uninterrupted run with the same seed.
 docs/reliability.md lists these drills and their last results.
@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+from export.atomic import EXIT_DISK_FULL
 from tests.synthetic import make_dataset
 from tests.training.drill import (
     ROOT,
@@ -33,7 +34,6 @@ from tests.training.drill import (
 from tests.training.test_downstream import TINY as DOWNSTREAM_TINY
 from training.checkpoint import load_checkpoint
 from training.dataset.format import Dataset
-from training.durable import EXIT_DISK_FULL
 
 PRETEXT_TINY = str(ROOT / "training" / "configs" / "pretext-tiny.yaml")
 # Dropout on, augmentation on (pretext-tiny), 15 steps per epoch: 18 steps cross an epoch boundary.
@@ -41,7 +41,7 @@ PRETEXT_ARGS = ("model.encoder.dropout=0.1", "model.action.dropout=0.1", "run.ma
 
 
 def _pretext(data: Path, out: Path, *extra: str) -> tuple[str, ...]:
-    return ("pretext", "--config", PRETEXT_TINY, f"data.root={data}", f"run.out_dir={out}", *PRETEXT_ARGS, *extra)
+    return ("pretext", "--config", PRETEXT_TINY, f"data.root={data}", f"run.dir={out}", *PRETEXT_ARGS, *extra)
 
 
 def _position(ckpt: Path) -> dict:
@@ -116,7 +116,7 @@ def downstream_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 # 36 windows / batch 8 = 4 steps per epoch, 3 epochs; a resume state after every epoch and every 3 steps
 # within one: at steps 3, 4, 6, 8, 9, 12 (mid-epoch at 3, 6, 9).
 def _downstream(data: Path, out: Path, name: str, arm: tuple[str, ...]) -> tuple[str, ...]:
-    return ("downstream", f"data.path={data}", f"run.out_dir={out}", *DOWNSTREAM_TINY, *arm, "optim.epochs=3",
+    return ("downstream", f"data.root={data}", f"run.runs_dir={out}", *DOWNSTREAM_TINY, *arm, "optim.epochs=3",
             "run.seed=4", "run.save_every=3", f"run.name={name}")
 
 

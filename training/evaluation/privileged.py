@@ -271,13 +271,13 @@ def train_privileged(cfg: DownstreamConfig, train_idx: WindowIndex, val_idx: Win
     b = train_idx.batch(np.arange(len(train_idx)), np.random.default_rng(seed), images=False)
     columns = group_columns(inputs, tau_p)  # the goal group, when used, is always first
     mean, std = input_stats(window_inputs(priv, b["center"], b["goal"], tau_p)[:, columns])
-    model = PrivilegedMLP(columns, hidden, cfg.model.horizon, mean, std)
+    model = PrivilegedMLP(columns, hidden, cfg.data.n_future, mean, std)
     generator = torch.Generator().manual_seed(seed)
     loader = make_loader(train_idx, cfg.optim.batch_size, seed=seed, generator=generator)  # the policies' batch order
     epochs = cfg.epochs
     total = len(loader) * epochs if cfg.optim.max_steps is None else min(len(loader) * epochs, cfg.optim.max_steps)
     opt, sched = make_optimizer(model, cfg, total)
-    select_key = f"mse_pos_{horizon_labels(cfg.model.horizon, dt)[-1][1]}"
+    select_key = f"mse_pos_{horizon_labels(cfg.data.n_future, dt)[-1][1]}"
     spec = train_idx.action_spec
     best: dict[str, Any] = {"epoch": -1, "val": math.inf, "state": None}
     history, step = [], 0
@@ -348,7 +348,7 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cache_dir = out / "frame-cache"  # never beside a (possibly read-only, shared) dataset
-    base = [f"data.path={data}", f"run.out_dir={out}", f"data.cache_dir={cache_dir}", "run.progress=false"]
+    base = [f"data.root={data}", f"run.runs_dir={out}", f"data.cache_dir={cache_dir}", "run.progress=false"]
     cfg = load_config(DownstreamConfig, config, [*base, *overrides, "model.kind=goal-only", "run.name=goal-only"])
     if not cfg.data.val_split:
         raise UserError("the privileged baseline selects its epoch on validation: data.val_split must be set")
@@ -411,7 +411,7 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
 
     lower, upper = ratio(red.lower), ratio(red.upper)
     breakdown = None
-    switch = far_goal_switches(test_ds, test_cache, test_idx, cfg.model.horizon)
+    switch = far_goal_switches(test_ds, test_cache, test_idx, cfg.data.n_future)
     if switch is not None and 0 < switch.sum() < len(switch) and len(np.unique(groups[~switch])) > 1:
         keep = ~switch
         sub = clustered_reduction(errs["privileged-mlp"]["5s"][keep], errs["goal-only"]["5s"][keep], groups[keep],
