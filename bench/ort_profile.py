@@ -1,9 +1,10 @@
 """Where an ONNX graph's time goes: onnxruntime's per-node profile, summed over runs, slowest first.
 
-Usage: ``python bench/ort_profile.py MODEL.onnx [--runs N] [--threads T] [--batch B] [--top K] [--match S ...]``.
+Usage: ``python bench/ort_profile.py MODEL.onnx [--runs N] [--threads T] [--batch B] [--top K] [--match S ...] [--by-op]``.
 Inputs are made from the graph's own signature (uint8 inputs random 0..255, float inputs standard
 normal, dynamic dimensions = ``--batch``), so any exported ``policy.onnx`` / ``encoder.onnx`` /
-``policy.int8.onnx`` works. ``--match`` keeps only nodes whose op or name contains one of the strings.
+``policy.int8.onnx`` works. ``--match`` keeps only nodes whose op or name contains one of the strings; ``--by-op`` sums the
+nodes of each op type (after ``--match``), so two graphs' time can be compared op type by op type.
 This is how the int8 normalization slowdown in docs/benchmarks.md (export) was found.
 """
 
@@ -71,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--top", type=int, default=15)
     ap.add_argument("--match", nargs="*", default=[], help="keep nodes whose op or name contains one of these")
+    ap.add_argument("--by-op", action="store_true", help="sum the nodes of each op type (one row per op type)")
     args = ap.parse_args(argv)
     if not args.model.is_file():
         print(f"bench/ort_profile.py: error: no ONNX file at {args.model}", file=sys.stderr)
@@ -79,6 +81,13 @@ def main(argv: list[str] | None = None) -> int:
     total = sum(r[2] for r in rows)
     if args.match:
         rows = [r for r in rows if any(m in r[0] or m in r[1] for m in args.match)]
+    if args.by_op:
+        per_op: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0])
+        for op, _, ms in rows:
+            per_op[op][0] += ms
+            per_op[op][1] += 1
+        rows = sorted(((op, f"{int(n)} node(s), {100 * ms / total:.1f} %", ms) for op, (ms, n) in per_op.items()),
+                      key=lambda r: -r[2])
     print(f"{args.model}: {total:.3f} ms of node time per run ({args.runs} runs, {args.threads} thread(s), batch {args.batch})")
     for op, name, ms in rows[: args.top]:
         print(f"{ms:8.3f} ms  {op:22s} {name}")
