@@ -150,35 +150,99 @@ def test_int8_parity_with_pytorch_on_held_out_windows(tiny_int8_artifact: Path, 
     assert sig == [(i.name, i.shape, i.type) for i in _session(tiny_int8_artifact / "policy.onnx").get_inputs()]
 
 
-def test_int8_prep_expands_the_normalization_without_changing_the_graphs_answers(
+def _feed(contract, win) -> dict[str, np.ndarray]:
+    return {contract.io.frames_name: win.frames, contract.io.goal_name: win.goal}
+
+
+def test_int8_prep_folds_the_normalization_into_a_float_first_conv_exactly(
     tiny_int8_artifact: Path, tiny_artifact_data: Path, loaded, tmp_path: Path
 ) -> None:
-    """The int8 pre-processing broadcasts the per-channel mean/std to whole frames: same numbers, new shapes."""
+    """The tiny policy's first conv (3 -> 8) stays float and absorbs ``(x / 255 - mean) / std``: same answers."""
     from export.quantize import prepare_for_int8
 
     _, contract, _ = loaded
     pre = tmp_path / "pre.onnx"
     prep = prepare_for_int8(tiny_int8_artifact / "policy.onnx", pre)
-    assert prep.expanded == 2  # the mean (Sub) and the std (Div) ahead of the first convolution
-    h, w = contract.input.height, contract.input.width
-    shapes = {t.name: list(t.dims) for t in onnx.load(str(pre)).graph.initializer}
-    assert sum(1 for name, dims in shapes.items() if "_expanded_" in name and dims == [1, 3, h, w]) == 2
-    assert not any(dims == [1, 3, 1, 1] for dims in shapes.values())  # nothing left to broadcast per channel
+    assert prep.folded is not None and not prep.folded.quantized and prep.expanded == 0
+    graph = onnx.load(str(pre)).graph
+    first = next(n for n in graph.node if n.op_type == "Conv")
+    cast = next(n for n in graph.node if n.op_type == "Cast")
+    assert first.name == prep.folded.conv and [n.name for n in graph.node if cast.output[0] in n.input] == [first.name]
     win = load_windows(tiny_artifact_data, contract, "test", 16)
-    io_ = contract.io
-    feed = {io_.frames_name: win.frames, io_.goal_name: win.goal}
-    before = _session(tiny_int8_artifact / "policy.onnx").run(None, feed)[0]
-    np.testing.assert_allclose(_session(pre).run(None, feed)[0], before, rtol=0, atol=1e-6)
-    # The layer that writes the actions is the one kept in float: a Gemm/MatMul reading the head's last hidden layer.
-    nodes = {n.name: n for n in onnx.load(str(pre)).graph.node}
-    assert len(prep.keep_float) == 1 and nodes[prep.keep_float[0]].op_type in ("Gemm", "MatMul")
-    # The shipped int8 graph was built from the expanded form, with that layer still float (no QDQ on its weight).
+    before = _session(tiny_int8_artifact / "policy.onnx").run(None, _feed(contract, win))[0]
+    np.testing.assert_allclose(_session(pre).run(None, _feed(contract, win))[0], before, rtol=0, atol=1e-5)
+    # Kept in float: that conv and the layer that writes the actions (a Gemm/MatMul reading the head's last hidden layer).
+    nodes = {n.name: n for n in graph.node}
+    assert prep.keep_float[-1] == first.name and len(prep.keep_float) == 2
+    assert nodes[prep.keep_float[0]].op_type in ("Gemm", "MatMul")
+    # The shipped int8 graph was built that way: float weights on both, the rest quantized, ReLUs folded away.
     int8 = onnx.load(str(tiny_int8_artifact / INT8))
-    int8_inits = {t.name for t in int8.graph.initializer}
-    assert any("_expanded_" in name for name in int8_inits)
-    last = next(n for n in int8.graph.node if n.name == prep.keep_float[0])
-    assert last.input[1] in int8_inits  # the float weight itself, not a DequantizeLinear output
-    assert any(n.op_type == "DequantizeLinear" for n in int8.graph.node)  # the rest is quantized
+    inits = {t.name for t in int8.graph.initializer}
+    for name in prep.keep_float:
+        assert next(n for n in int8.graph.node if n.name == name).input[1] in inits  # not a DequantizeLinear output
+    assert any(n.op_type == "DequantizeLinear" for n in int8.graph.node)
+    # ReLUs after int8 convs are folded into the conv's output range: none sits between a Dequantize and a Quantize
+    # (a requantization of a whole feature map). The float first conv's ReLU stays, before its QuantizeLinear.
+    dequantized = {n.output[0] for n in int8.graph.node if n.op_type == "DequantizeLinear"}
+    relus = [n for n in int8.graph.node if n.op_type == "Relu"]
+    assert not any(n.input[0] in dequantized for n in relus) and len(relus) <= 1
+
+
+def _first_conv_output(src: Path, dst: Path) -> str:
+    """Copy ``src`` with the first Conv's output as an extra graph output; returns its name."""
+    model = onnx.load(str(src))
+    conv = next(n for n in model.graph.node if n.op_type == "Conv")
+    out = conv.output[0]
+    add = next((n for n in model.graph.node if n.op_type == "Add" and out in n.input), None)
+    name = add.output[0] if add is not None and add.name.endswith("_add_border_bias") else out
+    model.graph.output.append(helper.make_tensor_value_info(name, TensorProto.FLOAT, None))
+    onnx.save(model, str(dst))
+    return name
+
+
+def test_a_quantized_first_conv_reads_the_uint8_pixels(
+    tiny_int8_artifact: Path, tiny_artifact_data: Path, loaded, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Wide first convs (16+ outputs; here forced to 8) are quantized on the raw pixels: no float frame at all.
+
+    Before quantization the fold changes only the outputs whose window overlaps the border (the
+    pixels are padded with the zero point, not the mean); feeding the uint8 frames to the first
+    DequantizeLinear changes no value of the QDQ graph.
+    """
+    from export import quantize
+    from export.quantize import prepare_for_int8, to_int8_static
+
+    _, contract, _ = loaded
+    monkeypatch.setattr(quantize, "FIRST_CONV_INT8_MIN_CHANNELS", 8)
+    src = tiny_int8_artifact / "policy.onnx"
+    pre = tmp_path / "pre.onnx"
+    prep = prepare_for_int8(src, pre)
+    assert prep.folded is not None and prep.folded.quantized and prep.folded.zero_point == 114  # ImageNet mean/std
+    assert prep.folded.conv not in prep.keep_float
+    win = load_windows(tiny_artifact_data, contract, "test", 8)
+    name = _first_conv_output(src, tmp_path / "src-conv.onnx")
+    assert _first_conv_output(pre, tmp_path / "pre-conv.onnx") == name
+    ref = _session(tmp_path / "src-conv.onnx").run([name], _feed(contract, win))[0]  # (N*τP, O, Ho, Wo)
+    got = _session(tmp_path / "pre-conv.onnx").run([name], _feed(contract, win))[0]
+    scale = float(np.abs(ref).max())
+    assert float(np.abs(got - ref)[:, :, 1:, 1:].max()) <= 1e-5 * scale  # stride 2, pad 1: only row/column 0 pad
+    assert float(np.abs(got - ref).max()) > 1e-3 * scale  # the border does differ: the zero point pads, not the mean
+
+    calib = load_windows(tiny_artifact_data, contract, "train", 8)
+    before = tmp_path / "before-feed.onnx"
+    with monkeypatch.context() as m:  # the QDQ graph as quantize_static wrote it: Cast -> Sub(z) -> Quantize -> Dequantize
+        m.setattr(quantize, "feed_uint8_frames", lambda model, folded: None)
+        to_int8_static(src, before, calib, contract, tmp_path)
+    after = to_int8_static(src, tmp_path / "after-feed.onnx", calib, contract, tmp_path)
+    graph = onnx.load(str(after)).graph
+    assert not any(n.op_type == "Cast" for n in graph.node)  # no float frame is made
+    inits = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    dq = [n for n in graph.node if n.op_type == "DequantizeLinear" and n.input[0] == prep.folded.frames_u8]
+    assert len(dq) == 1 and float(inits[dq[0].input[1]]) == 1.0 and int(inits[dq[0].input[2]]) == 114
+    assert any(n.op_type == "Cast" for n in onnx.load(str(before)).graph.node)
+    feed = _feed(contract, win)
+    a = qdq_reference_session(before).run(None, feed)[0]
+    np.testing.assert_allclose(qdq_reference_session(after).run(None, feed)[0], a, rtol=0, atol=1e-5)
 
 
 def test_a_failed_int8_check_names_the_cause_and_leaves_no_artifact(
