@@ -5,7 +5,11 @@ dataset (as the tiny test policy is, so its outputs are a trained policy's, not 
 exported to fp32 and quantized twice from the same calibration windows:
 
 - ``qdq-u8s8`` — full-range s8 weights (vanp's recipe before the 7-bit scheme);
-- ``qdq-u8s8-w7`` — 7-bit weights (``export.quantize.INT8_SCHEME``, what ``vanp-export --int8`` ships).
+- ``qdq-u8s8-w7`` — 7-bit weights (what ``vanp-export --int8`` ships).
+
+Both use the rest of ``export.quantize.INT8_SCHEME`` (``qdq-u8s8-w7-fold``: the frames' normalization
+and the ReLUs folded); they differ only in the weights' range, the part that depends on the CPU class.
+bench/bench_int8_speed.py compares the recipe with and without the folds.
 
 Per scheme, on held-out windows: max abs vs fp32 (the export check's quantity), max abs vs the QDQ
 reference (graph optimizations off: the graph's arithmetic in float, the same on every CPU — what
@@ -17,8 +21,6 @@ much less on VNNI/AMX or ARM64.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import logging
 import tempfile
 from pathlib import Path
@@ -33,22 +35,10 @@ BACKBONES = ("small", "resnet18", "resnet50")
 
 
 def _quantize(src: Path, dst: Path, calib: Any, contract: Any, reduce_range: bool) -> Path:
-    """``export.quantize.to_int8_static`` with the scheme's weight range (the same prep and exclusions)."""
-    from onnxruntime.quantization import CalibrationDataReader, quantize_static
+    """``export.quantize.to_int8_static`` (the shipped recipe: folds, exclusions) with the scheme's weight range."""
+    from export.quantize import to_int8_static
 
-    from export.quantize import INT8_OPS, _Reader, int8_options, prepare_for_int8
-
-    class Reader(_Reader, CalibrationDataReader):
-        pass
-
-    pre = dst.with_suffix(".pre.onnx")
-    prep = prepare_for_int8(src, pre)
-    opts = {**int8_options(), "reduce_range": reduce_range}
-    with contextlib.redirect_stdout(io.StringIO()):
-        quantize_static(str(pre), str(dst), Reader(calib, contract), op_types_to_quantize=INT8_OPS,
-                        nodes_to_exclude=prep.keep_float, **opts)
-    pre.unlink()
-    return dst
+    return to_int8_static(src, dst, calib, contract, dst.parent, reduce_range=reduce_range)
 
 
 def bench_backbone(backbone: str, data: Path, work: Path, steps: int, rounds: int) -> dict[str, Any]:
