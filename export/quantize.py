@@ -32,9 +32,10 @@ channel, so the first convolution's weights absorb ``a`` and its bias ``d``:
   float graph pads the normalized frame with 0 (the mean pixel, 104–124 per channel): only the
   outputs whose window overlaps the border differ, by that small pad difference (normalized
   −0.17 / −0.04 / +0.18 instead of 0), and the export check measures the result;
-- narrower first convolutions (the default model's 3 -> 8) stay in float, where onnxruntime's NCHWc
-  kernel beats its int8 one (measured: 0.88x vs 1.08x of fp32 at batch 1, and more accurate); the
-  fold is then exact: the border's bias is a per-position constant map added after the convolution.
+- narrower first convolutions (the default model's 3 -> 8) stay in float: onnxruntime's int8 kernel
+  ran that layer 2.5x slower than its fp32 NCHWc kernel and cost accuracy (docs/benchmarks.md,
+  "int8 speed"); the fold is then exact: the border's bias is a per-position constant map added
+  after the convolution.
 
 Where the graph has no such chain, the per-channel constants are broadcast to whole frames instead
 (:func:`expand_channel_constants`): onnxruntime runs int8 convolutions in NHWC and drops the frames'
@@ -287,7 +288,8 @@ def fold_normalization(model: onnx.ModelProto, min_int8_channels: int | None = N
     Quantized first conv (>= ``min_int8_channels`` outputs): ``Cast -> Sub(z) -> Conv(W a, b + sum W (d + a z))``,
     where ``Sub``'s output is given scale 1 and zero point ``z`` at quantization and then replaced by the
     uint8 frames (:func:`feed_uint8_frames`). Float first conv: ``Cast -> Conv(W a) -> Add(border bias)``, exact.
-    Needs shape inference's (N, C, H, W) for the cast output (``quant_pre_process`` provides it).
+    A float fold needs shape inference's (N, C, H, W) for the cast output (``quant_pre_process``
+    provides it); without it this returns None and changes nothing.
     ``min_int8_channels`` defaults to :data:`FIRST_CONV_INT8_MIN_CHANNELS` (read at call time).
     """
     if min_int8_channels is None:
@@ -303,9 +305,12 @@ def fold_normalization(model: onnx.ModelProto, min_int8_channels: int | None = N
     w_folded = (w * a[None, :, None, None]).astype(np.float32)  # (O, C, kh, kw)
     prefix = norm.conv.name or norm.conv.output[0]
     w_name = f"{prefix}_weight_normalization_folded"
-    g.initializer.append(numpy_helper.from_array(w_folded, w_name))
     cast_out, frames_u8 = norm.cast.output[0], norm.cast.input[0]
     quantized = w.shape[0] >= min_int8_channels
+    dims = _shape(model, cast_out)
+    if not quantized and (dims is None or len(dims) != 4 or dims[2] is None or dims[3] is None):
+        return None  # the float fold's border map needs a static (H, W); the caller expands the constants instead
+    g.initializer.append(numpy_helper.from_array(w_folded, w_name))
     if quantized:
         z = frame_zero_point(norm)
         centred, z_name, b_name = f"{cast_out}_centred", f"{prefix}_frame_zero_point", f"{prefix}_bias_normalization_folded"
@@ -315,9 +320,7 @@ def fold_normalization(model: onnx.ModelProto, min_int8_channels: int | None = N
         norm.conv.input[:] = [centred, w_name, b_name]
     else:
         z, centred = 0, ""
-        dims = _shape(model, cast_out)
-        if dims is None or len(dims) != 4 or dims[2] is None or dims[3] is None:
-            raise ValueError(f"int8: no static (N, C, H, W) for {cast_out!r}; run quant_pre_process first")
+        assert dims is not None and dims[2] is not None and dims[3] is not None
         bias = _border_bias(w, b, d, norm.conv, dims[2], dims[3]).astype(np.float32)
         b_name, out = f"{prefix}_border_bias", norm.conv.output[0]
         g.initializer.append(numpy_helper.from_array(bias, b_name))
