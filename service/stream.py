@@ -1,36 +1,30 @@
 """Live camera streams: per-robot 4 Hz windows of cached frame embeddings, and the batched step.
 
-A robot streams camera frames at whatever rate its camera runs. The model was trained on frames
-1 / rate_hz apart (0.25 s), so each robot's stream is *sampled* into slots of that width: slot
-``k = round((t - t0) / dt)`` where ``t`` is the frame's time (its CDR header stamp when it has one,
-else its arrival time) and ``t0`` the first frame's. The first frame of a new slot is taken; later
-frames of the same slot are dropped before they are decoded. A taken frame goes through
-``encoder.onnx`` once and its embedding joins the robot's window (the last τP slots); every taken
-frame of a full window gives one decision (``head.onnx`` on the window and the latest goal), so a
-robot gets one trajectory per slot.
+A robot streams frames at its camera's rate; the model was trained on frames 1 / rate_hz (0.25 s)
+apart, so each stream is *sampled* into slots: slot ``k = floor((t - t0) / dt + EARLY)``, ``t`` the
+frame's CDR header stamp when it has one, else its arrival time, ``t0`` the first frame's. The first
+frame of a slot is taken (later ones are dropped before decoding), goes through ``encoder.onnx``
+once, and its embedding joins the robot's window of the last τP slots. Each taken frame of a full
+window gives one decision (``head.onnx`` on the window and the latest goal): one trajectory per slot.
+A full window whose slot went unanswered for want of a goal is answered once by the next goal.
 
-Gaps: when slots are skipped (a late or slow camera) the newest embedding is held for the missing
-slots, keeping the window's spacing what the model expects; a gap of a whole window or more, a
-change of time base, or time running backwards by more than a window restarts the window.
+Gaps: skipped slots hold the newest embedding (the window keeps the spacing the model expects); a
+gap of a whole window, a change of time base or time going back by more than a window restarts it.
 
-Work is batched across robots: :meth:`StreamProcessor.step` takes every queued event, decodes the
-taken frames, runs the encoder once on all of them and the head once on all due decisions. Robots
-never share windows: every window is keyed by robot id. The step comes in two halves so that two
-threads can overlap them (the node decodes the next messages while the model runs on the last):
-:meth:`StreamProcessor.prepare` (claim slots, decode images) and :meth:`StreamProcessor.run`
-(encoder, windows, head). Window state is guarded by one lock, never held while decoding or running.
+Work is batched across robots (every window keyed by robot id), in two halves so that threads can
+overlap them: :meth:`StreamProcessor.prepare` (claim slots, decode images; steps in arrival order)
+and :meth:`StreamProcessor.run`, itself :meth:`~StreamProcessor.encode_frames` (the encoder: steps
+may run it at once) then :meth:`~StreamProcessor.complete` (windows and head, one step at a time in
+arrival order). Window state is guarded by one lock, never held while decoding or running a model.
 
-The stale-input watchdog lives here too: a robot whose last frame *arrived* (wall clock, never
-header stamps, which may be simulated time) more than ``watchdog_s`` ago gets one stop decision and
-its window restarts.
+The watchdog lives here too: a robot whose last frame *arrived* (wall clock, never header stamps,
+which may be simulated time) more than ``watchdog_s`` ago gets one stop decision; its window restarts.
 """
 
 from __future__ import annotations
 
-import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -38,12 +32,10 @@ from typing import Any
 import numpy as np
 
 from service.errors import InputError
+from service.stream_window import ARRIVAL, HEADER, RobotWindow
 
-#: Fraction of a slot by which a frame may come early and still open the slot (jitter tolerance).
-EARLY = 0.15
-#: Time bases a robot's frames can carry.
-ARRIVAL = "arrival"
-HEADER = "header"
+__all__ = ["ARRIVAL", "HEADER", "CameraEvent", "Decision", "GoalEvent", "Prepared", "RobotWindow", "Stale",
+           "StepResult", "StreamError", "StreamProcessor"]
 
 
 @dataclass
@@ -64,6 +56,7 @@ class GoalEvent:
 
     robot: str
     goal: np.ndarray  # (2,) float32 (distance m, bearing rad)
+    ack: Any = None  # opaque: whom to acknowledge once the goal is in (a Zenoh query), passed back in StepResult.acks
 
 
 @dataclass
@@ -86,6 +79,7 @@ class StreamError:
     source: str  # camera | goal
     detail: str
     field: str | None = None
+    ack: Any = None  # the refused goal's GoalEvent.ack: answered instead of published
 
 
 @dataclass
@@ -106,6 +100,8 @@ class StepResult:
     taken: int = 0  # frames encoded
     dropped: int = 0  # frames of an already-taken slot
     model: object = None  # the tag of the encoder/head pair that produced every decision (set_model)
+    acks: list[tuple[Any, GoalEvent]] = field(default_factory=list)  # goals applied whose sender awaits an ack
+    goal_slots: dict[str, int] = field(default_factory=dict)  # robot -> the waiting slot its new goal answered
 
 
 @dataclass
@@ -118,79 +114,14 @@ class Prepared:
     dropped: int
     started: float  # perf_counter at the start of prepare
     decode_ms: float
-
-
-class RobotWindow:
-    """One robot's sampling clock and its window of the last τP slot embeddings."""
-
-    def __init__(self, n_frames: int, dt: float) -> None:
-        self.n_frames = n_frames
-        self.dt = dt
-        self.embeddings: deque[np.ndarray] = deque(maxlen=n_frames)  # each (E,)
-        self.t0: float | None = None
-        self.timebase: str | None = None
-        self.last_slot = -1
-        self.pending_slot = -1  # highest slot already claimed by a frame in flight (dedupe before decode)
-        self.held = 0
-        self.last_arrival: float | None = None
-        self.goal: np.ndarray | None = None
-        self.stale = False
-        self.warned_no_goal = False
-        self.generation = 0  # bumped by every reset: frames claimed before it are not pushed after it
-
-    def reset(self) -> None:
-        """Forget the history (the goal holds)."""
-        self.generation += 1
-        self.embeddings.clear()
-        self.t0 = None
-        self.timebase = None
-        self.last_slot = -1
-        self.pending_slot = -1
-        self.held = 0
-
-    @property
-    def full(self) -> bool:
-        """True once τP slots are in the window."""
-        return len(self.embeddings) == self.n_frames
-
-    def claim(self, t: float, timebase: str) -> int | None:
-        """Slot for a frame at time ``t``, or None when its slot is already taken (drop it)."""
-        if self.t0 is None or timebase != self.timebase:
-            self.reset()
-            self.t0, self.timebase = t, timebase
-            self.pending_slot = 0
-            return 0
-        slot = math.floor((t - self.t0) / self.dt + EARLY)
-        newest = max(self.last_slot, self.pending_slot)
-        if slot <= newest:
-            if slot < newest - self.n_frames:  # the clock went backwards (a replayed bag, a restarted sim)
-                self.reset()
-                self.t0, self.timebase = t, timebase
-                self.pending_slot = 0
-                return 0
-            return None
-        self.pending_slot = slot
-        return slot
-
-    def push(self, slot: int, embedding: np.ndarray) -> None:
-        """Add the embedding of ``slot``; missed slots since the last one hold the previous embedding."""
-        gap = slot - self.last_slot - 1
-        if self.last_slot >= 0 and gap >= self.n_frames:
-            self.embeddings.clear()  # nothing of the old window is recent enough to hold
-        elif self.last_slot >= 0 and gap > 0 and self.embeddings:
-            for _ in range(gap):
-                self.embeddings.append(self.embeddings[-1])
-            self.held += gap
-        self.embeddings.append(embedding)
-        self.last_slot = slot
-
-    def window(self) -> np.ndarray:
-        """(τP, E) embeddings, oldest first."""
-        return np.stack(list(self.embeddings))
+    seq: int = 0  # the step's place in arrival order: windows take steps in this order (StreamWorker)
+    embeddings: np.ndarray | None = None  # (N, E), set by encode_frames
+    pair: tuple[Any, Any, object] | None = None  # (encode, decode, model) the step runs with
+    encoder_ms: float = 0.0
 
 
 class StreamProcessor:
-    """All robots' windows plus the batched encoder/head step. Not thread-safe: one worker owns it."""
+    """All robots' windows plus the batched encoder/head step (thread-safe as the module docstring says)."""
 
     def __init__(
         self,
@@ -258,8 +189,9 @@ class StreamProcessor:
             with self.lock:
                 win = self._window(ev.robot)
                 if win is None:
-                    src = "goal" if isinstance(ev, GoalEvent) else "camera"
-                    prep.errors.append(StreamError(ev.robot, src, f"node serves at most {self.max_robots} streaming robots"))
+                    src, ack = ("goal", ev.ack) if isinstance(ev, GoalEvent) else ("camera", None)
+                    prep.errors.append(StreamError(ev.robot, src, f"node serves at most {self.max_robots} streaming "
+                                                   "robots", None, ack))
                     continue
                 if isinstance(ev, GoalEvent):
                     prep.order.append(("goal", -1, ev))
@@ -287,23 +219,33 @@ class StreamProcessor:
 
     def run(self, prep: Prepared, cancel: Callable[[], bool] | None = None) -> StepResult:
         """Second half: the encoder on every taken frame, the windows in arrival order, the head on due ones."""
+        if not self.encode_frames(prep, cancel):
+            return StepResult(errors=list(prep.errors), dropped=prep.dropped, model=prep.pair[2] if prep.pair else None)
+        return self.complete(prep)
+
+    def encode_frames(self, prep: Prepared, cancel: Callable[[], bool] | None = None) -> bool:
+        """The encoder on every taken frame (steps may run it concurrently); False when ``cancel`` stopped it."""
         with self.lock:  # one pair for the whole step, whatever a concurrent set_model does
-            encode, decode, model = self.encode, self.decode, self.model
-        result = StepResult(errors=list(prep.errors), dropped=prep.dropped, model=model)
-        t_encoding = time.perf_counter()
-        embeddings = np.empty((0, 0), np.float32)
-        if prep.taken:
-            frames = np.stack([t[3] for t in prep.taken])  # (N, H, W, 3)
-            chunks = []
-            for s in range(0, len(frames), self.max_batch):
-                if cancel is not None and cancel():
-                    return result
-                chunks.append(encode(frames[s : s + self.max_batch]))
-            embeddings = np.concatenate(chunks)  # (N, E)
-        t_encoded = time.perf_counter()
-        result.taken = len(prep.taken)
+            prep.pair = (self.encode, self.decode, self.model)
+        t = time.perf_counter()
+        chunks = [np.empty((0, 0), np.float32)]
+        frames = np.stack([f[3] for f in prep.taken]) if prep.taken else chunks[0]  # (N, H, W, 3)
+        for s in range(0, len(prep.taken), self.max_batch):
+            if cancel is not None and cancel():
+                return False
+            chunks.append(prep.pair[0](frames[s : s + self.max_batch]))
+        prep.embeddings = np.concatenate(chunks[1:]) if prep.taken else chunks[0]  # (N, E)
+        prep.encoder_ms = (time.perf_counter() - t) * 1e3
+        return True
+
+    def complete(self, prep: Prepared) -> StepResult:
+        """The windows in arrival order, then the head on the due ones (steps must complete in ``seq`` order)."""
+        assert prep.pair is not None and prep.embeddings is not None, "encode_frames first"
+        _, decode, model = prep.pair
+        result = StepResult(errors=list(prep.errors), dropped=prep.dropped, model=model, taken=len(prep.taken))
+        t_head = time.perf_counter()
         with self.lock:
-            due = self._push(prep, embeddings, result)
+            due = self._push(prep, prep.embeddings, result)
         if due:
             emb = np.stack([d[3] for d in due])  # (D, τP, E)
             goals = np.stack([d[4] for d in due]).astype(np.float32)  # (D, 2)
@@ -311,12 +253,12 @@ class StreamProcessor:
                 [decode(emb[s : s + self.max_batch], goals[s : s + self.max_batch])
                  for s in range(0, len(due), self.max_batch)]
             )  # (D, τF, 2)
-            t_head = time.perf_counter()
+            t_done = time.perf_counter()
             timing = {
                 "decode": round(prep.decode_ms, 3),
-                "encoder": round((t_encoded - t_encoding) * 1e3, 3),
-                "head": round((t_head - t_encoded) * 1e3, 3),
-                "total": round((t_head - prep.started) * 1e3, 3),
+                "encoder": round(prep.encoder_ms, 3),
+                "head": round((t_done - t_head) * 1e3, 3),
+                "total": round((t_done - prep.started) * 1e3, 3),
                 "batch_frames": float(len(prep.taken)),
                 "batch_decisions": float(len(due)),
             }
@@ -326,32 +268,50 @@ class StreamProcessor:
 
     def _push(self, prep: Prepared, embeddings: np.ndarray, result: StepResult
               ) -> list[tuple[str, int, float, np.ndarray, np.ndarray, int]]:
-        """Goals and embeddings into the windows, in arrival order -> due (robot, slot, stamp, window, goal, held)."""
+        """Goals and embeddings into the windows, in arrival order -> due (robot, slot, stamp, window, goal, held).
+
+        A full window whose newest slot went unanswered for want of a goal is answered once by the
+        goal that comes next (a lockstep robot sends no further frame), at the end of the step unless
+        a newer frame of the robot in the same step is answered anyway.
+        """
         due: list[tuple[str, int, float, np.ndarray, np.ndarray, int]] = []
-        for kind, index, ev in prep.order:
+        waiting: dict[str, RobotWindow] = {}  # robots whose goal came to a window that waited for one
+
+        def decide(robot: str, win: RobotWindow) -> None:
+            due.append((robot, win.last_slot, win.last_stamp, win.window(), win.goal, win.held))
+            win.held, win.waiting = 0, False
+
+        for _, index, ev in prep.order:
             win = self.windows.get(ev.robot)
             if win is None:  # forgotten meanwhile
                 continue
-            if kind == "goal":
-                assert isinstance(ev, GoalEvent)
-                win.goal = ev.goal
-                win.warned_no_goal = False
+            if isinstance(ev, GoalEvent):
+                win.goal, win.warned_no_goal = ev.goal, False
+                if win.waiting and win.full:
+                    waiting[ev.robot] = win
+                if ev.ack is not None:
+                    result.acks.append((ev.ack, ev))
                 continue
             cam, slot, generation, _ = prep.taken[index]
             if generation != win.generation:  # the window restarted while this frame was in flight
                 result.dropped += 1
                 continue
             win.push(slot, embeddings[index])
+            win.last_stamp = cam.stamp
             if not win.full:
                 continue
             if win.goal is None:
+                win.waiting = True
                 if not win.warned_no_goal:  # once per robot until a goal comes, not once per slot
                     result.errors.append(StreamError(cam.robot, "goal", "no goal received yet; publish "
                                                      "{\"distance\", \"bearing\"} on the robot's goal key", "goal"))
                     win.warned_no_goal = True
                 continue
-            due.append((cam.robot, slot, cam.stamp, win.window(), win.goal, win.held))
-            win.held = 0
+            decide(cam.robot, win)
+        for robot, win in waiting.items():
+            if win.waiting and win.full and self.windows.get(robot) is win:
+                decide(robot, win)
+                result.goal_slots[robot] = win.last_slot
         return due
 
     def watchdog(self, now: float | None = None, busy: Collection[str] = ()) -> list[Stale]:

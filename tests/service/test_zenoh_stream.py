@@ -175,3 +175,34 @@ def test_overlapped_halves_equal_one_step_and_a_restart_drops_frames_in_flight()
     assert [s.robot for s in restarted.watchdog(now=103.0)] == ["r"]
     result = restarted.run(in_flight)
     assert result.decisions == [] and result.dropped == 1 and not restarted.windows["r"].embeddings
+
+
+def test_a_goal_after_a_full_window_answers_its_waiting_slot_once() -> None:
+    """Frames first, then the goal (a lockstep robot sends no further frame): the goal's step answers the
+    newest slot, with its stamp; the next goal does not answer it again; the next frame is answered as usual."""
+    proc, _ = make()
+    r = proc.step([cam("r", i, 10 + DT * i) for i in range(6)])
+    assert r.decisions == [] and [e.field for e in r.errors] == ["goal"]
+    r = proc.step([GoalEvent("r", np.array([3.0, 0.0], np.float32), ack="q1")])
+    assert [(d.slot, d.stamp) for d in r.decisions] == [(5, 10 + DT * 5)] and ids(r.decisions[0]) == list(range(6))
+    assert r.decisions[0].actions[0, 1] == 3.0 and r.goal_slots == {"r": 5}
+    assert [(ack, ev.robot) for ack, ev in r.acks] == [("q1", "r")]
+    r = proc.step([GoalEvent("r", np.array([4.0, 0.0], np.float32), ack="q2")])
+    assert r.decisions == [] and r.goal_slots == {} and len(r.acks) == 1  # slot 5 was answered already
+    r = proc.step([cam("r", 6, 10 + DT * 6)])
+    assert [d.slot for d in r.decisions] == [6] and r.decisions[0].actions[0, 1] == 4.0
+
+
+def test_a_goal_before_the_frames_changes_nothing() -> None:
+    """Goal first: one decision per slot from the sixth frame on, none for the goal itself; a goal for a window
+    not yet full answers nothing; a goal followed in the same step by the robot's next frame answers only that."""
+    proc, _ = make()
+    r = proc.step([GoalEvent("r", np.array([1.0, 0.0], np.float32))] + [cam("r", i, DT * i) for i in range(7)])
+    assert [d.slot for d in r.decisions] == [5, 6] and r.goal_slots == {}
+    partial, _ = make()
+    partial.step([cam("p", i, DT * i) for i in range(3)])
+    assert partial.step([GoalEvent("p", np.array([1.0, 0.0], np.float32))]).decisions == []
+    late, _ = make()
+    late.step([cam("l", i, DT * i) for i in range(6)])
+    r = late.step([GoalEvent("l", np.array([1.0, 0.0], np.float32)), cam("l", 6, DT * 6)])
+    assert [d.slot for d in r.decisions] == [6] and r.goal_slots == {}
