@@ -4,16 +4,17 @@
    ``ZenohNode.predict_answer`` (JSON parse, JPEG decode, ``policy.onnx``, answer), and (b) by a
    Zenoh ``get`` on ``vanp/<robot>/predict`` through the running node (the same work plus the
    transport, queueing and the worker hand-off), interleaved A B A B with a matmul reference.
-2. **Streaming capacity.** For ResNet-18 and ResNet-50 policies (random Kaiming weights, paper sizes)
-   in fp32 and static-int8 encoders, a separate "fleet" process publishes N robots' JPEG camera
-   frames at 4 Hz (phases staggered) plus their goals; the node (2 ORT intra-op threads) keeps each
-   robot's window, encodes every new frame once (batched across robots) and runs the head per
-   slot. A fleet size is "served" when at least 95 % of the due slots got a trajectory and the p95
-   latency from frame arrival to trajectory receipt is under one slot (0.25 s). N grows until it
-   fails; the table reports the largest served N and where the node's time went per frame.
+2. **CPU cost per stream frame** by stage (JPEG decode + crop/resize, encoder, head), in process CPU time.
+3. **Streaming capacity, old and new node side by side** (:mod:`bench.zenoh_stream`): ``vanp-zenoh``
+   processes with one model thread (the node before encoder runs overlapped) and with two, each fed
+   by a separate "fleet" process publishing N robots' JPEG frames at 4 Hz plus their goals, trials
+   alternating between the two at each N. "Served" = >= 95 % of the due slots answered and p95
+   latency from frame send to trajectory receipt <= 0.25 s (one slot); N grows until a node fails.
+   The table gives each node's largest served N, its p95 there and the cores it kept busy.
+   ``--quick``: ResNet-50 int8 only (the issue's target); the full run: ResNet-18/50, fp32 and int8.
 
 Models are exported once into ``artifacts/bench-zenoh/`` (git-ignored) and reused.
-Run: ``.venv/bin/python -m bench.bench_zenoh [--quick]``.
+Run: ``.venv/bin/python bench/run.py --quick zenoh`` (or ``-m bench.bench_zenoh [--quick]``).
 """
 
 from __future__ import annotations
@@ -27,17 +28,15 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 import shutil  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
-import textwrap  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from bench.common import interleave, matmul_gflops, median, percentile, save_result, table  # noqa: E402
+from bench.common import interleave, median, percentile, save_result, table  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = ROOT / "artifacts" / "bench-zenoh"
@@ -267,172 +266,45 @@ def bench_cost(model_dir: Path, jpegs: list[bytes], rounds: int) -> dict[str, An
             "cpu_bound_robots_2cores": int(2000.0 / (4.0 * frame_cost)), "rounds": rounds}
 
 
-# ---- 3. streaming capacity -----------------------------------------------------------------------
-
-# The robots: one process, N publishers at 4 Hz with staggered phases, one subscriber for all answers.
-FLEET = textwrap.dedent("""
-    import json, sys, time, zenoh
-    ep, prefix, tag, n, duration, frames_path, out = sys.argv[1:8]
-    n, duration = int(n), float(duration)
-    frames = json.load(open(frames_path))
-    frames = [bytes.fromhex(f) for f in frames]
-    c = zenoh.Config()
-    c.insert_json5("mode", '"client"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("connect/endpoints", json.dumps([ep]))
-    got = []
-    with zenoh.open(c) as s:
-        def on_answer(sample):
-            body = json.loads(sample.payload.to_bytes())
-            if not body.get("stale"):
-                got.append((time.time(), body["robot"], body["stamp"], body["slot"], body["timing_ms"]))
-        sub = s.declare_subscriber(f"{prefix}/*/trajectory", on_answer)
-        robots = [f"{tag}-{i}" for i in range(n)]
-        pubs = [s.declare_publisher(f"{prefix}/{r}/camera", encoding=zenoh.Encoding.IMAGE_JPEG) for r in robots]
-        for r in robots:
-            s.put(f"{prefix}/{r}/goal", json.dumps({"distance": 4.0, "bearing": 0.3}))
-        time.sleep(0.3)
-        start = time.monotonic() + 0.1
-        sent = [0] * n
-        k = 0
-        while True:
-            tick = start + 0.25 * k
-            if tick - start >= duration:
-                break
-            for i, pub in enumerate(pubs):   # robot i's frame k at tick + i/n of a slot
-                at = tick + 0.25 * i / n
-                delay = at - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-                pub.put(frames[(k + i) % len(frames)])
-                sent[i] += 1
-            k += 1
-        time.sleep(1.0)   # answers still in flight
-        sub.undeclare()
-    json.dump({"sent": sent, "answers": got}, open(out, "w"))
-""")
-
-
-def bench_stream(model_dir: Path, fleet_sizes: list[int], duration: float, jpegs: list[bytes]) -> dict[str, Any]:
-    """Largest fleet served at 4 Hz by one node with this model, and per-frame time split."""
-    from service.engine import Engine
-    from service.settings import Settings
-    from service.zenoh_node import ZenohNode
-    from service.zenoh_settings import ZenohSettings
-    from tests.fixtures_service import free_port
-
-    settings = Settings(intra_op_threads=2)
-    engine = Engine.load(model_dir, settings)
-    engine.warmup((1, 8))
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    trials = []
-    with tempfile.TemporaryDirectory() as tmp:
-        frames_path = Path(tmp) / "frames.json"
-        frames_path.write_text(json.dumps([j.hex() for j in jpegs]))
-        zs = ZenohSettings(listen=[ep], multicast_scouting=False, watchdog_s=2.0, stream_max_batch=32)
-        with ZenohNode(engine, zs, settings) as node:
-            c0, w0 = time.process_time(), time.monotonic()
-            time.sleep(2.0)
-            idle_cores = (time.process_time() - c0) / (time.monotonic() - w0)  # the node's own idle cost
-            for t_index, n in enumerate(fleet_sizes):
-                gflops = matmul_gflops()
-                load = os.getloadavg()[0]
-                out = Path(tmp) / f"fleet-{n}.json"
-                stats0, cpu0, wall0 = dict(node.stats), time.process_time(), time.monotonic()
-                subprocess.run([sys.executable, "-c", FLEET, ep, "vanp", f"t{t_index}", str(n), str(duration),
-                                str(frames_path), str(out)], check=True, timeout=duration + 120, cwd=ROOT)
-                cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
-                res = json.loads(out.read_text())
-                trial = _score(n, res, gflops, max(0.0, cpu - idle_cores * wall), wall,
-                               {k: node.stats[k] - stats0[k] for k in stats0})
-                trial["load_avg_1min"] = round(load, 1)
-                trials.append(trial)
-                log.info("%s: %d robots -> %s", model_dir.name, n, trial)
-                if not trial["served"]:
-                    break
-                time.sleep(2.5)  # the watchdog stops the last fleet before the next one starts
-    served = [t["robots"] for t in trials if t["served"]]
-    return {"model": model_dir.name, "max_robots": max(served) if served else 0, "trials": trials,
-            "idle_cores": round(idle_cores, 3)}
-
-
-def _score(n: int, res: dict[str, Any], gflops: float, cpu_s: float, wall_s: float,
-           stats: dict[str, int]) -> dict[str, Any]:
-    cores = cpu_s / wall_s  # cpu_s: the node's CPU above its idle baseline
-    # The first 5 frames of a robot fill its window. A frame the starved fleet process sent so late that the
-    # next one landed in the same 0.25 s slot is merged by design (frames_dropped), not the node's failure;
-    # frames the node shed because they waited too long (frames_late) do count against it.
-    expected = sum(max(0, s - 5) for s in res["sent"]) - stats["frames_dropped"]
-    answers = res["answers"]
-    latency = [recv - stamp for recv, _, stamp, _, _ in answers]
-    timing = [a[4] for a in answers]
-    frames = sum(t["batch_frames"] for t in timing) or 1.0
-    # Per-frame split of the node's stream work: every answer carries its step's totals; count each step once.
-    steps = {(t["total"], t["batch_frames"], t["decode"]): t for t in timing}.values()
-    n_frames = sum(t["batch_frames"] for t in steps) or 1.0
-    n_dec = sum(t["batch_decisions"] for t in steps) or 1.0
-    p95 = percentile(latency, 95) if latency else float("inf")
-    ratio = len(answers) / expected if expected else 0.0
-    return {
-        "robots": n, "expected": expected, "answered": len(answers), "answered_ratio": round(ratio, 3),
-        "latency_p50_ms": round(median(latency) * 1e3, 1) if latency else None,
-        "latency_p95_ms": round(p95 * 1e3, 1) if latency else None,
-        "served": bool(ratio >= 0.95 and p95 <= 0.25),
-        "decode_ms_per_frame": round(sum(t["decode"] for t in steps) / n_frames, 2),
-        "encoder_ms_per_frame": round(sum(t["encoder"] for t in steps) / n_frames, 2),
-        "head_ms_per_decision": round(sum(t["head"] for t in steps) / n_dec, 2),
-        "frames_per_step": round(n_frames / max(1, len(steps)), 2),
-        "node_cores_busy": round(cores, 2),
-        # CPU seconds the node process spent per taken frame (all its threads: Zenoh, decode, ORT, publish),
-        # nearly independent of how contended the machine is; 2 cores / (4 Hz x that) bounds the fleet size.
-        "node_cpu_ms_per_frame": round(cpu_s * 1e3 / max(1, stats["frames_taken"]), 2),
-        "cpu_bound_robots_2cores": int(2.0 / (4.0 * cpu_s / max(1, stats["frames_taken"]))) if cpu_s > 0 else None,
-        "frames_received": stats["frames"], "frames_dropped": stats["frames_dropped"],
-        "frames_late": stats.get("frames_late", 0), "overflow": stats["overflow"],
-        "matmul_gflops": round(gflops, 1),
-        "_frames_seen": frames,
-    }
+# ---- 3. streaming capacity: bench/zenoh_stream.py (old and new node side by side) ---------------------
 
 
 # ---- entry points --------------------------------------------------------------------------------
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    """Both benchmarks; prints the tables; returns a JSON-able dict."""
+    """The benchmarks; prints the tables; returns a JSON-able dict.
+
+    ``quick`` (the one-line check, a few minutes once the models are exported): the query round trip on the
+    tiny model, the per-stage CPU cost and the old-vs-new streaming capacity of ResNet-50 int8 only.
+    """
+    from bench.zenoh_stream import rows, side_by_side
+
     logging.getLogger("service").setLevel(logging.WARNING)
     blas_single = single_thread_blas() if Path("/proc/self/maps").exists() else False
-    backbones = ["resnet18", "resnet50"]
-    models = build_models(backbones)
-    query = [bench_query(ROOT / "tests" / "artifacts" / "tiny", rounds=30 if quick else 80),
-             bench_query(models["resnet18-fp32"], rounds=10 if quick else 30)]
+    names = ["resnet50-int8"] if quick else ["resnet18-fp32", "resnet18-int8", "resnet50-fp32", "resnet50-int8"]
+    models = build_models(sorted({n.split("-")[0] for n in names}))
+    query = [bench_query(ROOT / "tests" / "artifacts" / "tiny", rounds=30 if quick else 80)]
+    if not quick:
+        query.append(bench_query(models["resnet18-fp32"], rounds=30))
     jpegs = camera_jpegs(12, 240, 320)
-    sizes = [1, 2, 4, 8, 12, 16, 20, 24, 32, 40, 48] if not quick else [1, 4, 8, 12, 16, 24, 32]
+    sizes = [8, 16, 20, 24, 28, 32, 40, 48, 56] if quick else [1, 2, 4, 8, 12, 16, 20, 24, 28, 32, 40, 48, 56, 64]
     duration = 4.0 if quick else 8.0
-    names = ("resnet18-fp32", "resnet18-int8", "resnet50-fp32", "resnet50-int8")
     cost = [bench_cost(models[name], jpegs, rounds=5 if quick else 15) for name in names]
-    stream = [bench_stream(models[name], sizes, duration, jpegs) for name in names]
+    stream = [r for name in names for r in side_by_side(models[name], sizes, duration, jpegs)]
     print("\nQuery round trip (six 320x240 JPEGs, ms; median of interleaved rounds):")
     print(table(query, ["model", "payload_kb", "direct_ms", "zenoh_ms", "overhead_ms", "ratio", "zenoh_p90_ms",
                           "matmul_gflops"]))
     print("\nCPU ms per stream frame by stage (process CPU time, 2 ORT threads; batched = encoder and head at 16):")
     print(table(cost, list(cost[0])))
-    rows = []
-    for s in stream:
-        best = next((t for t in reversed(s["trials"]) if t["served"]), s["trials"][0])
-        failed = next((t for t in s["trials"] if not t["served"]), None)
-        rows.append({
-            "model": s["model"], "max_robots_4hz": s["max_robots"],
-            "at_max: p95_ms": best["latency_p95_ms"], "answered": best["answered_ratio"],
-            "decode_ms/frame": best["decode_ms_per_frame"], "encoder_ms/frame": best["encoder_ms_per_frame"],
-            "head_ms/decision": best["head_ms_per_decision"], "frames/step": best["frames_per_step"],
-            "node_cores": best["node_cores_busy"], "cpu_ms/frame": best["node_cpu_ms_per_frame"],
-            "cpu_bound_robots": best["cpu_bound_robots_2cores"], "load_avg": best["load_avg_1min"],
-            "next_size": f"{failed['robots']}: p95 {failed['latency_p95_ms']} ms, answered {failed['answered_ratio']}"
-            if failed else "not reached",
-        })
-    print(f"\nStreaming robots at 4 Hz on {os.cpu_count()} cores (320x240 JPEG cameras, {duration:g} s per fleet size):")
-    print(table(rows, list(rows[0])))
-    return {"query": query, "cost": cost, "stream": stream, "quick": quick, "load_avg_1min": os.getloadavg()[0], "blas_single_thread": blas_single, "cores": os.cpu_count(),
+    printed = rows(stream)
+    print(f"\nStreaming robots at 4 Hz on {os.cpu_count()} cores, old and new node side by side (vanp-zenoh processes; "
+          f"320x240 JPEG cameras, {duration:g} s per fleet size; served = >= 95 % of slots answered, p95 <= 250 ms; "
+          "cores = the node's CPU above idle while the fleet sent, at the largest served size; next_size = the first "
+          "size it failed):")
+    print(table(printed, list(printed[0])))
+    return {"query": query, "cost": cost, "stream": stream, "stream_table": printed, "quick": quick,
+            "load_avg_1min": os.getloadavg()[0], "blas_single_thread": blas_single, "cores": os.cpu_count(),
             "camera": [240, 320], "duration_s": duration}
 
 

@@ -302,6 +302,26 @@ class ZenohClient:
         self._put("goal", json.dumps({"distance": float(distance), "bearing": float(bearing)}).encode(),
                   zenoh.Encoding.APPLICATION_JSON)
 
+    def set_goal(self, distance: float, bearing: float, timeout: float = 10.0) -> dict[str, Any]:
+        """The local goal as a query on ``<prefix>/<robot>/goal``: returns once every node holds it.
+
+        The reply is ``{"robot", "goal", "slot"}``; ``slot`` is not null when the goal answered a full
+        window that waited for a goal (that slot's trajectory is on the trajectory key). VanpError for
+        a refused goal, TimeoutError when no node answers.
+        """
+        import zenoh
+
+        body = json.dumps({"distance": float(distance), "bearing": float(bearing)})
+        acks = []
+        for reply in self.session.get(self.key("goal"), payload=body, encoding=zenoh.Encoding.APPLICATION_JSON,
+                                      timeout=timeout, target=zenoh.QueryTarget.ALL):
+            if reply.ok is None:
+                raise _error_of(reply.err.payload.to_bytes())
+            acks.append(json.loads(reply.ok.payload.to_bytes()))
+        if not acks:
+            raise TimeoutError(f"no vanp node acknowledged {self.key('goal')} within {timeout:g} s")
+        return acks[0]
+
     def next_trajectory(self, timeout: float | None = None) -> Trajectory:
         """The next answer published on the trajectory key (queue.Empty after ``timeout``)."""
         return self._trajectories.get(timeout=timeout)

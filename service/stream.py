@@ -23,9 +23,10 @@ which may be simulated time) more than ``watchdog_s`` ago gets one stop decision
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,7 +36,7 @@ from service.errors import InputError
 from service.stream_window import ARRIVAL, HEADER, RobotWindow
 
 __all__ = ["ARRIVAL", "HEADER", "CameraEvent", "Decision", "GoalEvent", "Prepared", "RobotWindow", "Stale",
-           "StepResult", "StreamError", "StreamProcessor"]
+           "StepResult", "StreamError", "StreamProcessor", "Turnstile"]
 
 
 @dataclass
@@ -341,3 +342,26 @@ class StreamProcessor:
             for robot in gone:
                 del self.windows[robot]
         return gone
+
+
+class Turnstile:
+    """Steps enter their ordered part one at a time, in ``seq`` order, whichever thread ran their encoder."""
+
+    def __init__(self) -> None:
+        self._next = 0
+        self._cond = threading.Condition()
+
+    @contextlib.contextmanager
+    def turn(self, seq: int, cancel: Callable[[], bool]) -> Iterator[bool]:
+        """Wait for step ``seq``'s turn (yields False when ``cancel`` says stop first); then the next step's."""
+        with self._cond:
+            while self._next != seq and not cancel():
+                self._cond.wait(0.05)
+            mine = self._next == seq
+        try:
+            yield mine
+        finally:
+            if mine:
+                with self._cond:
+                    self._next += 1
+                    self._cond.notify_all()

@@ -1,11 +1,15 @@
 """The Zenoh node's live-stream worker: camera and goal messages -> one trajectory per robot per 4 Hz slot.
 
-Two threads over one :class:`~service.stream.StreamProcessor`, overlapping so that both cores work at
+Threads over one :class:`~service.stream.StreamProcessor`, overlapping so that both cores work at
 saturation: the **decode thread** takes queued messages, sheds frames that waited too long, parses
-them (JPEG or CDR camera messages, JSON or CDR goals), claims 4 Hz slots and decodes the taken JPEGs;
-it hands each prepared batch to the **model thread**, which runs the encoder (batched across robots),
-updates the windows, runs the head on due windows, publishes the trajectories (and, for ROS 2
-robots, TwistStamped/Twist and Path) and runs the watchdog. One prepared batch waits while the model runs.
+them (JPEG or CDR camera messages, JSON or CDR goals), claims 4 Hz slots and decodes the taken JPEGs,
+and hands each prepared step, numbered in arrival order, to ``stream_workers`` **model threads**.
+A model thread runs the encoder on its step (batched across robots; onnxruntime releases the GIL,
+so two steps' encoder runs overlap each other and the decoding), then waits for its step's turn
+(:class:`~service.stream.Turnstile`) to update the windows, run the head on the due ones and publish the trajectories
+(and, for ROS 2 robots, TwistStamped/Twist and Path) and goal acknowledgments: windows and answers
+keep arrival order per robot. The first model thread also runs the watchdog. ``stream_workers=1``
+is the node before model threads overlapped (one model thread, one decoding ahead of it).
 """
 
 from __future__ import annotations
@@ -26,11 +30,32 @@ from service import ros2
 from service.decode import decode_image, validate_goal
 from service.errors import InputError
 from service.predict import encode_answer, stop_answer
-from service.stream import ARRIVAL, HEADER, CameraEvent, Decision, GoalEvent, Prepared, Stale, StreamProcessor
+from service.stream import (
+    ARRIVAL,
+    HEADER,
+    CameraEvent,
+    Decision,
+    GoalEvent,
+    Prepared,
+    Stale,
+    StepResult,
+    StreamProcessor,
+    Turnstile,
+)
 from service.zenoh_settings import ZenohSettings
-from service.zenoh_workers import CAMERA, TRAJECTORY, Publisher, cdr_encoding, check_robot
+from service.zenoh_workers import (
+    CAMERA,
+    TRAJECTORY,
+    Publisher,
+    cdr_encoding,
+    check_robot,
+    json_encoding,
+    reply_err,
+)
 
 if TYPE_CHECKING:
+    import zenoh
+
     from service.engine import Engine
     from service.ros2_keys import Ros2Mapping
     from service.settings import Settings
@@ -49,6 +74,7 @@ class Raw:
     wall: float  # time.time()
     ros2: bool = False
     key: str = ""  # the ROS 2 key it arrived on (rmw_zenoh keys name the message type)
+    query: zenoh.Query | None = None  # a goal sent as a query: replied to once the goal is in (or refused)
 
 
 class StreamWorker:
@@ -64,9 +90,11 @@ class StreamWorker:
         self.stats = stats
         self.mappings = mappings
         self.queue: queue.Queue[Raw | None] = queue.Queue(zs.stream_queue)
-        # One prepared batch waits while the model runs on the last: decode and inference overlap, and a
+        # One prepared batch waits while the model threads run: decode and inference overlap, and a
         # backlog stays in the raw queue, where the age check sheds it.
         self.handoff: queue.Queue[tuple[list[Raw], Prepared] | None] = queue.Queue(1)
+        self.turns = Turnstile()
+        self._seq = 0  # the next prepared step's number (the decode thread's, or step()'s caller's)
         # Camera messages received but not yet processed, per robot: a robot with frames in the queue is
         # not silent, however far behind the worker is, so the watchdog must not stop it.
         self._queued: dict[str, int] = {}
@@ -91,12 +119,16 @@ class StreamWorker:
 
     # ---- intake (Zenoh's threads) --------------------------------------------------------------
 
-    def enqueue(self, kind: str, robot: str, payload: bytes, is_ros2: bool, key: str = "") -> None:
-        """Queue a camera/goal message (counted as overflow when the queue is full)."""
+    def enqueue(self, kind: str, robot: str, payload: bytes, is_ros2: bool, key: str = "",
+                query: zenoh.Query | None = None) -> None:
+        """Queue a camera/goal message (counted as overflow when the queue is full; a goal query is told so)."""
         try:
-            self.queue.put_nowait(Raw(kind, robot, payload, time.monotonic(), time.time(), is_ros2, key))
+            self.queue.put_nowait(Raw(kind, robot, payload, time.monotonic(), time.time(), is_ros2, key, query))
         except queue.Full:
             self.stats["overflow"] += 1
+            if query is not None:
+                _answer(query, None, {"detail": "node is busy: too many stream messages waiting; retry later",
+                                      "field": None})
             return
         if kind == CAMERA:
             with self._queued_lock:
@@ -165,28 +197,54 @@ class StreamWorker:
                     self.stats["frames_late"] += 1  # shed: its trajectory would come too late to use
                     continue
             try:
-                events.append(self.parse(raw))
+                event = self.parse(raw)
             except InputError as exc:
-                self.publisher.error(raw.robot, raw.kind, exc.to_body())
+                if raw.query is not None:
+                    _answer(raw.query, None, exc.to_body())
+                else:
+                    self.publisher.error(raw.robot, raw.kind, exc.to_body())
+                continue
+            if isinstance(event, GoalEvent):
+                event.ack = raw.query
+            events.append(event)
         if not self.engine.has_streaming and any(isinstance(e, CameraEvent) for e in events):
             for robot in sorted({e.robot for e in events if isinstance(e, CameraEvent)}):
                 self.publisher.error(robot, CAMERA, {"detail": "camera: this model has no encoder.onnx/head.onnx "
                                                      "streaming pair; use the predict key", "field": "camera"})
             events = [e for e in events if isinstance(e, GoalEvent)]
-        return self.processor.prepare(events)
+        prep = self.processor.prepare(events)
+        prep.seq, self._seq = self._seq, self._seq + 1  # numbered once prepared: every number reaches its turn
+        return prep
 
     # ---- running and publishing ----------------------------------------------------------------
 
     def finish(self, prep: Prepared, cancel: Callable[[], bool]) -> None:
-        """Encoder, windows, head, then publish (the model thread's half of a step)."""
-        result = self.processor.run(prep, cancel=cancel)
+        """The encoder (overlapping other steps'), then in the step's turn windows, head and publishing."""
+        encoded = False
+        try:
+            encoded = self.processor.encode_frames(prep, cancel)
+        finally:  # a failed encoder run still passes its turn on, or every later step would wait for it
+            with self.turns.turn(prep.seq, cancel) as mine:
+                if mine and encoded:
+                    self.publish(self.processor.complete(prep))
+
+    def publish(self, result: StepResult) -> None:
+        """A completed step's errors, trajectories and goal acknowledgments, with its counts."""
         self.stats["frames_taken"] += result.taken
         self.stats["frames_dropped"] += result.dropped
         for err in result.errors:
-            self.publisher.error(err.robot, err.source, {"detail": err.detail, "field": err.field})
+            body = {"detail": err.detail, "field": err.field}
+            if err.ack is not None:
+                _answer(err.ack, None, body)
+            else:
+                self.publisher.error(err.robot, err.source, body)
         engine = cast("Engine", result.model) if result.model is not None else self.engine  # the step's model
         for decision in result.decisions:
             self.publish_decision(decision, engine)
+        for query, goal in result.acks:
+            _answer(query, {"robot": goal.robot, "goal": {"distance": float(goal.goal[0]),
+                                                          "bearing": float(goal.goal[1])},
+                            "slot": result.goal_slots.get(goal.robot)}, None)
 
     def step(self, batch: list[Raw], cancel: Callable[[], bool] = lambda: False) -> None:
         """Both halves in the caller's thread (tests, and a node without its threads)."""
@@ -236,10 +294,10 @@ class StreamWorker:
             self.publisher.bytes(m.path_key, ros2.encode_path(np.zeros((0, 3)), stale.stamp, self.contract.dt,
                                                               m.frame_id), cdr_encoding())
 
-    # ---- the two threads -------------------------------------------------------------------------
+    # ---- the threads -------------------------------------------------------------------------------
 
     def decode_loop(self, stop: threading.Event) -> None:
-        """Take up to ``8 x stream_max_batch`` messages, prepare them, hand them to the model thread."""
+        """Take up to ``8 x stream_max_batch`` messages, prepare them, hand them to the model threads."""
         tick = min(0.05, self.zs.watchdog_s / 4.0)
         limit = 8 * self.zs.stream_max_batch  # messages per step; the rest wait for the next step
         while not stop.is_set():
@@ -260,8 +318,8 @@ class StreamWorker:
         with contextlib.suppress(queue.Full):
             self.handoff.put_nowait(None)
 
-    def model_loop(self, stop: threading.Event) -> None:
-        """Run prepared batches, publish, and run the watchdog and the forgetting of silent robots."""
+    def model_loop(self, stop: threading.Event, watchdog: bool = True) -> None:
+        """Run prepared batches and publish; with ``watchdog``, also the watchdog and forgetting silent robots."""
         tick = min(0.05, self.zs.watchdog_s / 4.0)
         last_forget = time.monotonic()
         while not stop.is_set():
@@ -270,6 +328,8 @@ class StreamWorker:
             except queue.Empty:
                 item = ()  # type: ignore[assignment]
             if item is None:
+                with contextlib.suppress(queue.Full):
+                    self.handoff.put_nowait(None)  # the other model threads stop too
                 return
             if item:
                 batch, prep = item
@@ -280,6 +340,8 @@ class StreamWorker:
                 finally:
                     self._dequeued(batch)
             now = time.monotonic()
+            if not watchdog:
+                continue
             for stale in self.processor.watchdog(now, busy=self._busy_robots()):
                 self.publish_stop(stale)
             if now - last_forget > 1.0:
@@ -287,6 +349,19 @@ class StreamWorker:
                     log.info("forgot the stream state of robot %s (silent for %.0f s)", robot, self.zs.forget_s)
                     self.publisher.drop(f"{self.zs.prefix}/{robot}/")
                 last_forget = now
+
+
+def _answer(query: zenoh.Query, body: dict[str, Any] | None, error: dict[str, Any] | None) -> None:
+    """Reply to a goal query (``body``, or the error reply ``error``) and finalize it; a closed session is no error."""
+    try:
+        if error is not None:
+            reply_err(query, error)
+        else:
+            query.reply(query.key_expr, json.dumps(body), encoding=json_encoding())
+    except Exception as exc:
+        log.debug("goal reply failed: %s", exc)
+    finally:
+        query.drop()
 
 
 def _take(q: queue.Queue[Raw | None], limit: int, timeout: float) -> tuple[list[Raw], bool]:

@@ -68,6 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="serve only this robot id (repeatable; default: any robot) [VANP_ZENOH_ROBOTS]")
     v.add_argument("--watchdog", type=float, metavar="SECONDS",
                    help="stream watchdog: no frame for this long -> stop trajectory (default: 1.0) [VANP_ZENOH_WATCHDOG_S]")
+    v.add_argument("--stream-workers", type=int, metavar="N",
+                   help="stream model threads whose encoder runs overlap (default: 2; 1 = one model thread) "
+                        "[VANP_ZENOH_STREAM_WORKERS]")
     v.add_argument("--ros2", action="append", metavar="ROBOT=NAMESPACE",
                    help="ROS 2 interop through zenoh-bridge-ros2dds for ROBOT under NAMESPACE (repeatable) [VANP_ZENOH_ROS2]")
     v.add_argument("--ros2-transport", choices=("bridge", "rmw_zenoh"),
@@ -88,6 +91,7 @@ def _zenoh_overrides(args: argparse.Namespace) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for flag, name in (("mode", "mode"), ("connect", "connect"), ("listen", "listen"), ("config", "config"),
                        ("cfg", "cfg"), ("prefix", "prefix"), ("robot", "robots"), ("watchdog", "watchdog_s"),
+                       ("stream_workers", "stream_workers"),
                        ("ros2", "ros2"), ("ros2_transport", "ros2_transport"), ("status_file", "status_file"),
                        ("tls_root_ca", "tls_root_ca"), ("tls_cert", "tls_cert"), ("tls_key", "tls_key"), ("acl", "acl"),
                        ("acl_admin", "acl_admins")):

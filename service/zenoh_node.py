@@ -11,6 +11,8 @@ Keys (``<prefix>`` defaults to ``vanp``; ``<robot>`` is one key chunk; ``docs/ap
   and ``<prefix>/<robot>/goal`` (JSON ``{"distance", "bearing"}``, the latest holds): the robot's
   live stream, sampled at the model rate into a window of cached embeddings
   (:mod:`service.stream`); one answer per 4 Hz slot on the trajectory key (``"source": "stream"``).
+  A goal sent as a query (``get`` on the goal key) is answered once it is in: ``{"robot", "goal",
+  "slot"}`` (``slot``: the waiting slot it answered, else null), or an error reply.
 - ``<prefix>/<robot>/error``: malformed observations, frames or goals (``{"detail", "field", "source"}``).
 - Watchdog: a streaming robot without a frame for ``watchdog_s`` gets a stop answer (all
   velocities 0) with ``"stale": true``.
@@ -23,8 +25,9 @@ Keys (``<prefix>`` defaults to ``vanp``; ``<robot>`` is one key chunk; ``docs/ap
 This module declares the keys and routes what arrives; the work is in :mod:`service.zenoh_workers`
 and the session in :mod:`service.zenoh_session`. Threads: Zenoh callbacks only enqueue (no Zenoh
 calls inside them, no heavy work on Zenoh's threads); ``request_workers`` threads answer queries and
-observations through the predictor's micro-batcher; the stream's decode thread and model thread
-overlap JPEG decoding with encoder/head runs (batched across robots) and run the watchdog; a monitor
+observations through the predictor's micro-batcher; the stream's decode thread and ``stream_workers``
+model threads overlap JPEG decoding with encoder/head runs (batched across robots; encoder runs overlap
+each other too) and run the watchdog (:mod:`service.stream_worker`); a monitor
 logs connection changes (Zenoh itself reconnects to ``connect`` endpoints when a peer or router comes
 back, and re-announces the node's declarations). :meth:`ZenohNode.close` closes the session (an
 unclosed session with callbacks hangs interpreter exit) and joins every thread.
@@ -33,6 +36,7 @@ unclosed session with callbacks hangs interpreter exit) and joins every thread.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -186,7 +190,8 @@ class ZenohNode:
         for i in range(self.zs.request_workers):
             self._spawn(self.requests.run, f"vanp-zenoh-request-{i}")
         self._spawn(self.stream.decode_loop, "vanp-zenoh-stream-decode")
-        self._spawn(self.stream.model_loop, "vanp-zenoh-stream-model")
+        for i in range(self.zs.stream_workers):  # the first one also runs the watchdog
+            self._spawn(functools.partial(self.stream.model_loop, watchdog=i == 0), f"vanp-zenoh-stream-model-{i}")
         self._spawn(self.monitor.run, "vanp-zenoh-monitor")
         log.info("Zenoh node %s serving %s on %s/%s/{predict,observation,camera,goal}%s", self.zid,
                  self.engine.model_info.name, self.zs.prefix, "|".join(self.zs.robots) or "*",
@@ -223,6 +228,7 @@ class ZenohNode:
             ent.append(s.declare_subscriber(f"{p}/{chunk}/{OBSERVATION}", self.requests.on_observation))
             ent.append(s.declare_subscriber(f"{p}/{chunk}/{CAMERA}", self._on_stream(CAMERA)))
             ent.append(s.declare_subscriber(f"{p}/{chunk}/{GOAL}", self._on_stream(GOAL)))
+            ent.append(s.declare_queryable(f"{p}/{chunk}/{GOAL}", self._on_goal_query))  # a goal with its ack
         for robot, m in self.mappings.items():
             ent.append(s.declare_subscriber(m.camera_key, self._on_stream(CAMERA, robot)))
             ent.append(s.declare_subscriber(m.goal_key, self._on_stream(GOAL, robot)))
@@ -290,6 +296,11 @@ class ZenohNode:
             self.stream.enqueue(kind, who, sample.payload.to_bytes(), robot is not None, key if robot is not None else "")
 
         return on_sample
+
+    def _on_goal_query(self, query: zenoh.Query) -> None:
+        """A ``get`` on ``<prefix>/<robot>/goal`` with a goal: queued as a goal, replied to once it is in."""
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        self.stream.enqueue(GOAL, self.requests.robot_of(str(query.key_expr)), payload, False, query=query)
 
     def _on_health(self, query: zenoh.Query) -> None:
         # Small and non-blocking, so it answers on Zenoh's thread (reply inside a callback is fine).

@@ -99,6 +99,9 @@ class ZenohSettings(BaseSettings):
     # A frame that waited longer than this (s, since arrival) is shed: under overload robots get fewer but
     # fresh trajectories (missed slots hold the previous embedding) instead of ever-later ones.
     stream_max_age_s: float = Field(default=0.5, gt=0.0)
+    # Model threads: each runs the encoder on its own batch (runs overlap on the cores; windows and answers
+    # keep arrival order). 1 = the node before they overlapped (one model thread); bench/run.py zenoh compares.
+    stream_workers: int = Field(default=2, ge=1, le=16)
 
     # --- requests (predict queries, observations) ---------------------------------------------
     request_workers: int = Field(default=1, ge=1, le=64)  # threads running predict (ORT sessions are shared)
