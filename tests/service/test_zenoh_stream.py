@@ -206,3 +206,48 @@ def test_a_goal_before_the_frames_changes_nothing() -> None:
     late.step([cam("l", i, DT * i) for i in range(6)])
     r = late.step([GoalEvent("l", np.array([1.0, 0.0], np.float32)), cam("l", 6, DT * 6)])
     assert [d.slot for d in r.decisions] == [6] and r.goal_slots == {}
+
+
+def test_overlapping_encoder_runs_still_complete_in_arrival_order() -> None:
+    """Two model threads: the second batch's encoder runs while the first one's is still running (held here on
+    an event), yet the windows take the batches, and decisions come out, in arrival order."""
+    import threading
+
+    from service.stream import Turnstile
+
+    first_may_finish, second_encoded = threading.Event(), threading.Event()
+    proc, _ = make()
+    plain = proc.encode
+
+    def encode(frames: np.ndarray) -> np.ndarray:
+        if len(frames) == 6:  # the first batch: held until the second batch has been encoded
+            assert first_may_finish.wait(30), "deadlock guard"
+        else:
+            second_encoded.set()
+        return plain(frames)
+
+    proc.encode = encode
+    goal = GoalEvent("r", np.array([1.0, 0.0], np.float32))
+    first = proc.prepare([goal] + [cam("r", i, DT * i) for i in range(6)])
+    second = proc.prepare([cam("r", 6, DT * 6)])
+    first.seq, second.seq = 0, 1
+    turns, out, errors = Turnstile(), [], []
+
+    def model_thread(prep) -> None:  # noqa: ANN001
+        try:
+            assert proc.encode_frames(prep)
+            with turns.turn(prep.seq, lambda: False) as mine:
+                assert mine
+                out.extend(d.slot for d in proc.complete(prep).decisions)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=model_thread, args=(p,)) for p in (first, second)]
+    for t in threads:
+        t.start()
+    assert second_encoded.wait(30), "deadlock guard"  # the second encoder ran while the first was held
+    assert out == []  # ... but its step waits for the first one's turn
+    first_may_finish.set()
+    for t in threads:
+        t.join(30)
+    assert not errors and out == [5, 6]
