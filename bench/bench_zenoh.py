@@ -278,7 +278,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     ``quick`` (the one-line check, a few minutes once the models are exported): the query round trip on the
     tiny model, the per-stage CPU cost and the old-vs-new streaming capacity of ResNet-50 int8 only.
     """
-    from bench.zenoh_stream import rows, side_by_side
+    from bench.zenoh_stream import FULL_VARIANTS, VARIANTS, rows, side_by_side
 
     logging.getLogger("service").setLevel(logging.WARNING)
     blas_single = single_thread_blas() if Path("/proc/self/maps").exists() else False
@@ -291,7 +291,8 @@ def run(quick: bool = False) -> dict[str, Any]:
     sizes = [8, 16, 20, 24, 28, 32, 40, 48, 56] if quick else [1, 2, 4, 8, 12, 16, 20, 24, 28, 32, 40, 48, 56, 64]
     duration = 4.0 if quick else 8.0
     cost = [bench_cost(models[name], jpegs, rounds=5 if quick else 15) for name in names]
-    stream = [r for name in names for r in side_by_side(models[name], sizes, duration, jpegs)]
+    variants = VARIANTS if quick else FULL_VARIANTS
+    stream = [r for name in names for r in side_by_side(models[name], sizes, duration, jpegs, variants)]
     print("\nQuery round trip (six 320x240 JPEGs, ms; median of interleaved rounds):")
     print(table(query, ["model", "payload_kb", "direct_ms", "zenoh_ms", "overhead_ms", "ratio", "zenoh_p90_ms",
                           "matmul_gflops"]))

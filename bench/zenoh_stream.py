@@ -36,6 +36,8 @@ VARIANTS: dict[str, dict[str, int]] = {
     "old: 1 model thread": {"stream_workers": 1, "intra_op_threads": 2},
     "new: 2 model threads": {"stream_workers": 2, "intra_op_threads": 2},
 }
+#: The full run adds the new threading with one onnxruntime thread per run (the two runs fill the cores).
+FULL_VARIANTS = {**VARIANTS, "new: 2 model threads, 1 ORT thread": {"stream_workers": 2, "intra_op_threads": 1}}
 
 # The robots: one process, N publishers at 4 Hz with staggered phases, one subscriber for all answers.
 FLEET = textwrap.dedent("""
