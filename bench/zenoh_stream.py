@@ -204,7 +204,7 @@ def side_by_side(model_dir: Path, sizes: list[int], duration: float, jpegs: list
                  variants: dict[str, dict[str, int]] | None = None) -> list[dict[str, Any]]:
     """Largest fleet each variant serves at 4 Hz, trials alternating between the variants at each size."""
     variants = variants or VARIANTS
-    results = {name: {"model": model_dir.name, "node": name, "settings": s, "trials": []} for name, s in variants.items()}
+    results: dict[str, dict[str, Any]] = {name: {"model": model_dir.name, "node": name, "settings": s, "trials": []} for name, s in variants.items()}
     with tempfile.TemporaryDirectory() as tmp, ExitStack() as stack:
         frames_path = Path(tmp) / "frames.json"
         frames_path.write_text(json.dumps([j.hex() for j in jpegs]))

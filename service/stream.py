@@ -279,6 +279,7 @@ class StreamProcessor:
         waiting: dict[str, RobotWindow] = {}  # robots whose goal came to a window that waited for one
 
         def decide(robot: str, win: RobotWindow) -> None:
+            assert win.goal is not None
             due.append((robot, win.last_slot, win.last_stamp, win.window(), win.goal, win.held))
             win.held, win.waiting = 0, False
 
