@@ -175,3 +175,79 @@ def test_overlapped_halves_equal_one_step_and_a_restart_drops_frames_in_flight()
     assert [s.robot for s in restarted.watchdog(now=103.0)] == ["r"]
     result = restarted.run(in_flight)
     assert result.decisions == [] and result.dropped == 1 and not restarted.windows["r"].embeddings
+
+
+def test_a_goal_after_a_full_window_answers_its_waiting_slot_once() -> None:
+    """Frames first, then the goal (a lockstep robot sends no further frame): the goal's step answers the
+    newest slot, with its stamp; the next goal does not answer it again; the next frame is answered as usual."""
+    proc, _ = make()
+    r = proc.step([cam("r", i, 10 + DT * i) for i in range(6)])
+    assert r.decisions == [] and [e.field for e in r.errors] == ["goal"]
+    r = proc.step([GoalEvent("r", np.array([3.0, 0.0], np.float32), ack="q1")])
+    assert [(d.slot, d.stamp) for d in r.decisions] == [(5, 10 + DT * 5)] and ids(r.decisions[0]) == list(range(6))
+    assert r.decisions[0].actions[0, 1] == 3.0 and r.goal_slots == {"r": 5}
+    assert [(ack, ev.robot) for ack, ev in r.acks] == [("q1", "r")]
+    r = proc.step([GoalEvent("r", np.array([4.0, 0.0], np.float32), ack="q2")])
+    assert r.decisions == [] and r.goal_slots == {} and len(r.acks) == 1  # slot 5 was answered already
+    r = proc.step([cam("r", 6, 10 + DT * 6)])
+    assert [d.slot for d in r.decisions] == [6] and r.decisions[0].actions[0, 1] == 4.0
+
+
+def test_a_goal_before_the_frames_changes_nothing() -> None:
+    """Goal first: one decision per slot from the sixth frame on, none for the goal itself; a goal for a window
+    not yet full answers nothing; a goal followed in the same step by the robot's next frame answers only that."""
+    proc, _ = make()
+    r = proc.step([GoalEvent("r", np.array([1.0, 0.0], np.float32))] + [cam("r", i, DT * i) for i in range(7)])
+    assert [d.slot for d in r.decisions] == [5, 6] and r.goal_slots == {}
+    partial, _ = make()
+    partial.step([cam("p", i, DT * i) for i in range(3)])
+    assert partial.step([GoalEvent("p", np.array([1.0, 0.0], np.float32))]).decisions == []
+    late, _ = make()
+    late.step([cam("l", i, DT * i) for i in range(6)])
+    r = late.step([GoalEvent("l", np.array([1.0, 0.0], np.float32)), cam("l", 6, DT * 6)])
+    assert [d.slot for d in r.decisions] == [6] and r.goal_slots == {}
+
+
+def test_overlapping_encoder_runs_still_complete_in_arrival_order() -> None:
+    """Two model threads: the second batch's encoder runs while the first one's is still running (held here on
+    an event), yet the windows take the batches, and decisions come out, in arrival order."""
+    import threading
+
+    from service.stream import Turnstile
+
+    first_may_finish, second_encoded = threading.Event(), threading.Event()
+    proc, _ = make()
+    plain = proc.encode
+
+    def encode(frames: np.ndarray) -> np.ndarray:
+        if len(frames) == 6:  # the first batch: held until the second batch has been encoded
+            assert first_may_finish.wait(30), "deadlock guard"
+        else:
+            second_encoded.set()
+        return plain(frames)
+
+    proc.encode = encode
+    goal = GoalEvent("r", np.array([1.0, 0.0], np.float32))
+    first = proc.prepare([goal] + [cam("r", i, DT * i) for i in range(6)])
+    second = proc.prepare([cam("r", 6, DT * 6)])
+    first.seq, second.seq = 0, 1
+    turns, out, errors = Turnstile(), [], []
+
+    def model_thread(prep) -> None:  # noqa: ANN001
+        try:
+            assert proc.encode_frames(prep)
+            with turns.turn(prep.seq, lambda: False) as mine:
+                assert mine
+                out.extend(d.slot for d in proc.complete(prep).decisions)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=model_thread, args=(p,)) for p in (first, second)]
+    for t in threads:
+        t.start()
+    assert second_encoded.wait(30), "deadlock guard"  # the second encoder ran while the first was held
+    assert out == []  # ... but its step waits for the first one's turn
+    first_may_finish.set()
+    for t in threads:
+        t.join(30)
+    assert not errors and out == [5, 6]
