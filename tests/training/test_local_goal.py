@@ -174,13 +174,25 @@ def test_contract_records_the_goal_and_reads_version_1_as_paper() -> None:
         GoalSpec(lookahead_m=9.0, lookahead_range_m=(3.0, 8.0))
 
 
-def test_the_committed_tiny_artifact_is_version_1_and_reads_as_paper() -> None:
+def test_a_real_version_1_artifacts_metadata_reads_as_paper() -> None:
+    # Recorded from the tiny artifact as committed before its regeneration (contract version 1, no goal
+    # definition): artifacts of that age are on robots and must keep loading with their old meaning.
+    recorded = Path(__file__).resolve().parents[1] / "artifacts" / "contract-v1-metadata.json"
+    meta = json.loads(recorded.read_text())["metadata"]
+    assert json.loads(meta["vanp.contract.version"]) == 1
+    assert "vanp.contract.goal.definition" not in meta
+    contract = Contract.from_metadata(meta)
+    assert contract.goal.definition == "paper" and contract.goal.normalization == "none"
+
+
+def test_the_committed_tiny_artifact_names_its_goal() -> None:
     import onnx
 
     root = Path(__file__).resolve().parents[1] / "artifacts" / "tiny"
     meta = {p.key: p.value for p in onnx.load(str(root / "policy.onnx"), load_external_data=False).metadata_props}
-    assert json.loads(meta["vanp.contract.version"]) == 1
-    assert Contract.from_metadata(meta).goal.definition == "paper"
+    contract = Contract.from_metadata(meta)
+    assert json.loads(meta["vanp.contract.version"]) == contract.version >= 2
+    assert json.loads(meta["vanp.contract.goal.definition"]) == contract.goal.definition
 
 
 def test_reference_goal_is_normalized_inside_the_model() -> None:

@@ -163,7 +163,8 @@ def cached_state(out: Path, ds: Dataset, cache: FrameCache, splits: list[str]) -
     sizes) so a rerun into the same ``--out`` skips the replay; written atomically, read without pickle."""
     import io
 
-    from training.dataset.format import atomic_write_bytes, manifest_sha256
+    from export.atomic import atomic_write_bytes
+    from training.dataset.format import manifest_sha256
 
     key = f"{manifest_sha256(ds.root)[:16]}-{'-'.join(splits)}-r{N_RAYS}-{RAY_RANGE:g}m-p{N_PEDS}"
     path = out / f"privileged-state-{key}.npz"
@@ -334,9 +335,9 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
     """
     from dataclasses import replace
 
+    from export.atomic import atomic_write_bytes, atomic_write_json
     from training.checkpoint import Checkpoint, save_checkpoint
     from training.config import load_config, to_dict
-    from training.dataset.format import atomic_write_bytes, atomic_write_json
     from training.downstream.loop import dataset_contract, make_index, train_downstream
     from training.evaluation.bootstrap import clustered_reduction
     from training.evaluation.score import predict_windows, trajectory_metrics, window_errors, window_groups
