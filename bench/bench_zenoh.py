@@ -72,36 +72,13 @@ def _calibration_frames(contract: Any, n: int) -> np.ndarray:
     return windows.frames.reshape(-1, h, w, 3)[:n]  # (N·τP, H, W, 3) -> (n, H, W, 3)
 
 
-def _quantize_encoder(src: Path, dst: Path, frames: np.ndarray, frame_name: str, work: Path) -> None:
-    """Static QDQ int8 copy of ``encoder.onnx`` (the recipe of ``export.quantize``, for the frame input)."""
-    import contextlib
-    import io
+def _quantize_encoder(src: Path, dst: Path, frames: np.ndarray, contract: Any, work: Path) -> None:
+    """Static int8 copy of ``encoder.onnx`` with the shipped recipe (``export.quantize.to_int8_static``:
+    ``INT8_SCHEME``, normalization folded, uint8 pixels into the first conv), calibrated on ``frames``."""
+    from export.quantize import to_int8_static
 
-    from onnxruntime.quantization import (
-        CalibrationDataReader,
-        CalibrationMethod,
-        QuantFormat,
-        QuantType,
-        quantize_static,
-    )
-    from onnxruntime.quantization.shape_inference import quant_pre_process
-
-    from export.quantize import INT8_OPS
-
-    class Reader(CalibrationDataReader):
-        def __init__(self) -> None:
-            self.items = iter([{frame_name: frames[i : i + 4]} for i in range(0, len(frames), 4)])
-
-        def get_next(self) -> dict[str, np.ndarray] | None:
-            return next(self.items, None)
-
-    pre = work / ".encoder-pre.onnx"
-    with contextlib.redirect_stdout(io.StringIO()):
-        quant_pre_process(str(src), str(pre))
-        quantize_static(str(pre), str(dst), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=CalibrationMethod.MinMax, op_types_to_quantize=INT8_OPS)
-    pre.unlink(missing_ok=True)
+    feeds = [{contract.io.frame_name: frames[i : i + 4]} for i in range(0, len(frames), 4)]  # (≤4, H, W, 3) each
+    to_int8_static(src, dst, feeds, contract, work)
 
 
 def build_models(backbones: list[str]) -> dict[str, Path]:
@@ -110,12 +87,13 @@ def build_models(backbones: list[str]) -> dict[str, Path]:
 
     from export.contract import Contract
     from export.onnx_export import export_graphs, set_metadata
+    from export.quantize import INT8_SCHEME
     from training.models import EncoderConfig, PolicyConfig, PolicyModel
     from training.policy_checkpoint import policy_contract
 
     out: dict[str, Path] = {}
     for backbone in backbones:
-        fp32, int8 = CACHE / f"{backbone}-fp32", CACHE / f"{backbone}-int8"
+        fp32, int8 = CACHE / f"{backbone}-fp32", CACHE / f"{backbone}-int8-{INT8_SCHEME}"  # a new recipe, a new copy
         if not (fp32 / "head.onnx").is_file():
             log.info("exporting a random-weight %s policy (once)", backbone)
             torch.manual_seed(0)
@@ -140,7 +118,7 @@ def build_models(backbones: list[str]) -> dict[str, Path]:
             shutil.rmtree(tmp, ignore_errors=True)
             tmp.mkdir(parents=True)
             _quantize_encoder(fp32 / "encoder.onnx", tmp / "encoder.onnx", _calibration_frames(contract, 32),
-                              contract.io.frame_name, tmp)
+                              contract, tmp)
             import onnx
 
             meta = {p.key: p.value for p in onnx.load(str(fp32 / "head.onnx"), load_external_data=False).metadata_props

@@ -155,8 +155,11 @@ def _topological_sort(graph: onnx.GraphProto) -> None:
 class _Reader:
     """onnxruntime CalibrationDataReader over calibration windows, a few windows per batch."""
 
-    def __init__(self, windows: Windows, contract: Contract, batch: int = 4) -> None:
+    def __init__(self, windows: Windows | list[dict[str, np.ndarray]], contract: Contract, batch: int = 4) -> None:
         io_ = contract.io
+        if isinstance(windows, list):  # ready-made feeds, e.g. single frames for the streaming encoder.onnx
+            self._items = iter(windows)
+            return
         self._items = iter(
             [
                 {io_.frames_name: windows.frames[i : i + batch], io_.goal_name: windows.goal[i : i + batch]}
@@ -419,10 +422,14 @@ def int8_options() -> dict[str, Any]:
 
 
 def to_int8_static(
-    src: Path, dst: Path, calib: Windows, contract: Contract, work_dir: Path, *, fold: bool = True,
+    src: Path, dst: Path, calib: Windows | list[dict[str, np.ndarray]], contract: Contract, work_dir: Path, *,
+    fold: bool = True,
     op_types: list[str] | None = None, reduce_range: bool = True,
 ) -> Path:
     """Static QDQ int8 copy of ``src``, activation ranges calibrated on ``calib`` windows.
+
+    ``calib`` may instead be a list of input feeds (name -> batch) for a graph with other inputs than
+    ``policy.onnx``'s, such as the streaming ``encoder.onnx`` (bench/bench_zenoh.py).
 
     The defaults are :data:`INT8_SCHEME`; ``fold=False, op_types=["Conv", "MatMul", "Gemm"]`` is the
     older ``qdq-u8s8-w7`` and ``reduce_range=False`` full-range weights (for bench/bench_int8.py).
@@ -459,7 +466,7 @@ def to_int8_static(
            f"into int8 {folded.conv}, which reads uint8 pixels (zero point {folded.zero_point})" if folded.quantized
            else f"into float {folded.conv} (exact)")
     log.info("int8 QDQ model calibrated on %d %s windows (normalization folded: %s; %d constants expanded; "
-             "kept in float: %s)", len(calib), calib.split, how, prep.expanded, ", ".join(prep.keep_float) or "none")
+             "kept in float: %s)", len(calib), getattr(calib, "split", "given"), how, prep.expanded, ", ".join(prep.keep_float) or "none")
     return dst
 
 
