@@ -68,7 +68,7 @@ FULL = Plan(
     ),
     downstream_config="downstream-cpu.yaml",
     downstream_overrides=("optim.epochs=50",),
-    dagger_rounds=0,
+    dagger_rounds=1,
     dagger_beta=0.5,
     dagger_worlds=20,
 )  # fmt: skip
