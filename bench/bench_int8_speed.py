@@ -51,7 +51,11 @@ def _models(tmp: Path) -> list[tuple[str, Any, Any, Path]]:
     from training.policy_checkpoint import load_policy, policy_contract
 
     out = []
-    ckpt = _default_work() / "runs" / "policy" / "checkpoints" / "policy.safetensors"
+    from training.default_model import FULL
+
+    # The served policy is the plan's last DAgger round's (behaviour cloning's when it has none).
+    run = f"policy-dagger{FULL.dagger_rounds}" if FULL.dagger_rounds else "policy"
+    ckpt = _default_work() / "runs" / run / "checkpoints" / "policy.safetensors"
     if ckpt.is_file() and (_default_work() / "data").is_dir():
         model, contract, _ = load_policy(ckpt)
         out.append(("default", model.eval(), contract, _default_work() / "data"))
