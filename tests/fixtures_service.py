@@ -1,6 +1,7 @@
 """Session fixtures of the service room: a served artifact (+ its PyTorch checkpoint), a real uvicorn server.
 
-``served_model`` is the export room's ``tiny_artifact`` with its checkpoint and dataset; ``http_server``
+``served_model`` is the export room's ``tiny_artifact`` with its checkpoint and dataset; ``engine`` it loaded
+in-process (module scope); ``http_server``
 a real ``vanp-serve`` process on a free port; ``serve_only_venv`` a fresh venv with ``.[serve]`` alone.
 """
 
@@ -46,6 +47,18 @@ def served_model(tiny_artifact: Path, tiny_policy_checkpoint: Path, tiny_artifac
     """The export room's tiny artifact (trained on world frames when the world exists) and its checkpoint."""
     return ServedModel(artifact=Path(tiny_artifact), checkpoint=Path(tiny_policy_checkpoint),
                        data=Path(tiny_artifact_data))
+
+
+@pytest.fixture(scope="module")
+def engine(served_model: ServedModel) -> Any:
+    """The served model in a one-thread :class:`service.engine.Engine`, warmed for batches 1 and 2 (per module:
+    a test module may leave it in any state). Modules that need another warm-up define their own."""
+    from service.engine import Engine
+    from service.settings import Settings
+
+    eng = Engine.load(served_model.artifact, Settings(intra_op_threads=1))
+    eng.warmup((1, 2))
+    return eng
 
 
 def window_requests(dataset: Path, n: int) -> list[WindowRequest]:

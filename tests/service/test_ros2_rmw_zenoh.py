@@ -40,13 +40,6 @@ CAMERA_TOPIC = "camera/image"  # neither .../compressed nor .../image_raw: the k
 
 
 @pytest.fixture(scope="module")
-def engine(served_model: ServedModel) -> Engine:
-    eng = Engine.load(served_model.artifact, SETTINGS)
-    eng.warmup((1, 2))
-    return eng
-
-
-@pytest.fixture(scope="module")
 def windows(served_model: ServedModel) -> list[WindowRequest]:
     return window_requests(served_model.data, 2)
 

@@ -31,13 +31,6 @@ NO_GOAL = "no goal received yet"
 
 
 @pytest.fixture(scope="module")
-def engine(served_model: ServedModel) -> Engine:
-    eng = Engine.load(served_model.artifact, SETTINGS)
-    eng.warmup((1, 2))
-    return eng
-
-
-@pytest.fixture(scope="module")
 def windows(served_model: ServedModel) -> list[WindowRequest]:
     return window_requests(served_model.data, 2)
 

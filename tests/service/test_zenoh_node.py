@@ -41,13 +41,6 @@ WATCHDOG_S = 1.2  # long enough that a loaded CI machine's pauses never fire it 
 
 
 @pytest.fixture(scope="module")
-def engine(served_model: ServedModel) -> Engine:
-    eng = Engine.load(served_model.artifact, SETTINGS)
-    eng.warmup((1, 2))
-    return eng
-
-
-@pytest.fixture(scope="module")
 def windows(served_model: ServedModel) -> list[WindowRequest]:
     return window_requests(served_model.data, 3)
 
