@@ -150,6 +150,29 @@ def test_int8_parity_with_pytorch_on_held_out_windows(tiny_int8_artifact: Path, 
     assert sig == [(i.name, i.shape, i.type) for i in _session(tiny_int8_artifact / "policy.onnx").get_inputs()]
 
 
+def test_the_streaming_encoder_quantizes_from_ready_made_feeds(
+    tiny_artifact: Path, tiny_artifact_data: Path, loaded, tmp_path: Path
+) -> None:
+    """``to_int8_static`` calibrates a graph other than ``policy.onnx`` (``encoder.onnx``: one frame input) from a
+    list of feeds, as bench/bench_zenoh.py does; the QDQ graph keeps the encoder's inputs and tracks fp32."""
+    from export.quantize import to_int8_static
+
+    _, contract, _ = loaded
+    name, (h, w) = contract.io.frame_name, (contract.input.height, contract.input.width)
+    calib = load_windows(tiny_artifact_data, contract, "train", 8).frames.reshape(-1, h, w, 3)  # (8·τP, H, W, 3)
+    test = load_windows(tiny_artifact_data, contract, "test", 4).frames.reshape(-1, h, w, 3)
+    feeds = [{name: calib[i : i + 4]} for i in range(0, len(calib), 4)]
+    dst = to_int8_static(tiny_artifact / "encoder.onnx", tmp_path / "encoder.int8.onnx", feeds, contract, tmp_path)
+    ops = {n.op_type for n in onnx.load(str(dst)).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    fp32 = _session(tiny_artifact / "encoder.onnx")
+    assert [(i.name, i.type) for i in _session(dst).get_inputs()] == [(i.name, i.type) for i in fp32.get_inputs()]
+    ref = fp32.run(None, {name: test})[0]  # (N, E)
+    out = qdq_reference_session(dst).run(None, {name: test})[0]  # the graph's own arithmetic: any CPU
+    diff, scale = float(np.abs(out - ref).max()), float(np.abs(ref).max())
+    assert 0 < diff <= 0.1 * scale, f"int8 encoder max abs {diff:.3g} against embeddings up to {scale:.3g}"
+
+
 def _feed(contract, win) -> dict[str, np.ndarray]:
     return {contract.io.frames_name: win.frames, contract.io.goal_name: win.goal}
 
