@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from export.contract import cpu_class
 from training.dataset.format import Dataset
 from training.dataset.windows import FrameCache, WindowIndex
 from training.downstream.config import DownstreamConfig
@@ -456,18 +457,11 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
         "far_goal_breakdown": breakdown,
         "wall_s": {"replay": round(replay_s, 1), "total": round(time.perf_counter() - t0, 1)},
         "host": {"cpus": os.cpu_count(), "python": platform.python_version(), "load_avg": list(os.getloadavg()),
-                 "avx512_vnni": _has_vnni(), "torch_threads": torch.get_num_threads()},
+                 "cpu_class": cpu_class(), "torch_threads": torch.get_num_threads()},
     }  # fmt: skip
     atomic_write_json(out / "privileged.json", report)
     atomic_write_bytes(out / "privileged.md", privileged_markdown(report).encode())
     return report
-
-
-def _has_vnni() -> bool:
-    try:
-        return "avx512_vnni" in Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
 
 
 def privileged_markdown(rep: dict[str, Any]) -> str:
@@ -494,7 +488,7 @@ def privileged_markdown(rep: dict[str, Any]) -> str:
         f"(train {rep['goal']['train']}, test {rep['goal']['test']}); {rep['epochs']} epochs, seed {rep['seed']}. "
         f"Wall time {rep['wall_s']['total']:.0f} s (re-simulation {rep['wall_s']['replay']:.0f} s, goal-only training "
         f"{m['goal-only']['train_wall_s']:.0f} s, MLP training {m['privileged-mlp']['train_wall_s']:.0f} s); "
-        f"{rep['host']['cpus']} CPUs, avx512_vnni {'yes' if rep['host']['avx512_vnni'] else 'no'}, "
+        f"{rep['host']['cpus']} CPUs, {rep['host']['cpu_class']}, "
         f"load average at the end {', '.join(f'{x:.1f}' for x in rep['host']['load_avg'])}.",
     ]
     return "\n".join(lines) + "\n"

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from export.atomic import atomic_write_bytes, atomic_write_json
+from export.contract import cpu_class
 from training.errors import UserError
 from training.evaluation.bootstrap import DecisionRule, clustered_reduction
 from training.evaluation.cells import Cell, CellRunner
@@ -327,15 +328,8 @@ def analyze(root: Path | str, sizes: ClaimSizes) -> dict[str, Any]:
         "per_seed": per_seed,
         "world_wall_s": {c: runner.result(c)["wall_s"] for c in ("world-train", "world-test")},  # type: ignore[index]
         "host": {"cpus": os.cpu_count(), "python": platform.python_version(), "load_avg": os.getloadavg(),
-                 "avx512_vnni": _has_vnni()},  # fmt: skip
+                 "cpu_class": cpu_class()},  # fmt: skip
     }
-
-
-def _has_vnni() -> bool:
-    try:
-        return "avx512_vnni" in Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
 
 
 def claim_markdown(rep: dict[str, Any]) -> str:
