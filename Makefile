@@ -28,8 +28,12 @@ $(STAMP): pyproject.toml constraints/serve.txt
 
 setup: $(STAMP)
 
+# One pytest worker per core, whole files per worker (module fixtures stay shared; session fixtures are
+# built once per worker). TEST_WORKERS=0 runs serially.
+TEST_WORKERS ?= 2
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # Extra flags for the default-model build (`--quick`: tiny sizes, a smoke build; the tests use it).
 DEFAULT_MODEL_FLAGS ?=
