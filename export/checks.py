@@ -32,6 +32,11 @@ STREAMING_MAX_ABS = 1e-5
 BATCH_MAX_ABS = 1e-5
 FP16_MAX_ABS = 1e-2
 INT8_MAX_ABS = 0.1
+#: int8 calibration windows (fewer when the split has fewer). MinMax ranges from 32 windows missed activations
+#: the held-out windows reach (the DAgger-1 default policy: 0.131 vs PyTorch at 32, 0.108 at 128, 0.086 at 512;
+#: docs/benchmarks.md). onnxruntime's MinMax calibrator keeps only each tensor's ReduceMin/ReduceMax per batch,
+#: so more windows cost calibration time (one fp32 pass each), not memory.
+N_CALIB = 512
 STEPS_3S = 12  # first 12 of 20 steps at 4 Hz (the paper's "MSE at 3 s")
 
 

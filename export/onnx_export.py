@@ -271,7 +271,7 @@ def export_artifact(
     int8: bool = False,
     split: str = "test",
     n_check: int = 16,
-    n_calib: int = 32,
+    n_calib: int = checks.N_CALIB,
     calib_split: str = "train",
     int8_tolerance: float = checks.INT8_MAX_ABS,
     name: str | None = None,
