@@ -2,6 +2,8 @@
 
 - ``world_dataset``: a small synthesized dataset (10 worlds x 60 ticks, seed 123, two workers) —
   the real ``vanp-data synth`` path, so ``Dataset.open`` / ``WindowIndex`` see what users get.
+- ``three_worlds``: 3 worlds x 32 ticks (seed 7, one worker), one world per split: the smallest dataset
+  that replays worlds (the privileged baseline, the linear probes).
 - ``world_bags``: two worlds (60 ticks each) written three ways from the *same* runs: the direct
   dataset and, for every world, a ROS 1 ``.bag`` and a ROS 2 mcap bag (for the ingest tests)::
 
@@ -19,6 +21,7 @@ import pytest
 
 WORLD_DATASET = {"worlds": 10, "ticks": 60, "seed": 123}
 WORLD_BAGS = {"worlds": 2, "ticks": 60, "seed": 321}
+THREE_WORLDS = {"worlds": 3, "ticks": 32, "seed": 7}
 
 
 @pytest.fixture(scope="session")
@@ -28,6 +31,16 @@ def world_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     out = tmp_path_factory.mktemp("world") / "dataset"
     synthesize(out, WORLD_DATASET["worlds"], WORLD_DATASET["ticks"], WORLD_DATASET["seed"], workers=2, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def three_worlds(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """3 worlds x 32 ticks: one each in train / val / test (split by world)."""
+    from training.world.synth import synthesize
+
+    out = tmp_path_factory.mktemp("three-worlds") / "sim"
+    synthesize(out, THREE_WORLDS["worlds"], THREE_WORLDS["ticks"], THREE_WORLDS["seed"], workers=1, progress=False)
     return out
 
 

@@ -52,18 +52,8 @@ def test_a_wall_ahead_gives_the_expected_rays_and_a_pedestrian_on_the_left_its_r
     assert rays == pytest.approx(np.full(N_RAYS, RAY_RANGE))
 
 
-@pytest.fixture(scope="module")
-def tiny_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """3 worlds x 32 ticks: one each in train / val / test (split by world)."""
-    from training.world.synth import synthesize
-
-    out = tmp_path_factory.mktemp("privileged-world") / "sim"
-    synthesize(out, worlds=3, ticks=32, seed=7, workers=1, progress=False)
-    return out
-
-
-def test_the_replay_reproduces_the_stored_poses_and_a_changed_world_is_refused(tiny_world: Path) -> None:
-    ds = Dataset.open(tiny_world)
+def test_the_replay_reproduces_the_stored_poses_and_a_changed_world_is_refused(three_worlds: Path) -> None:
+    ds = Dataset.open(three_worlds)
     priv = privileged_state(ds, FrameCache(ds), ["val"])
     tid = ds.split_ids("val")[0]
     o, n = FrameCache(ds).offsets[tid], ds.record(tid).length
@@ -78,10 +68,10 @@ def test_the_replay_reproduces_the_stored_poses_and_a_changed_world_is_refused(t
             pass
 
 
-def test_privileged_command_trains_both_and_writes_the_table(tiny_world: Path, tmp_path: Path, capsys) -> None:
+def test_privileged_command_trains_both_and_writes_the_table(three_worlds: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "p"
     # Scored on every window (all 3 worlds; a smoke test, not a held-out score): in one world the far goal changes.
-    rc = eval_cli(["privileged", "--data", str(tiny_world), "--test", str(tiny_world), "--test-split", "all", "--out", str(out),
+    rc = eval_cli(["privileged", "--data", str(three_worlds), "--test", str(three_worlds), "--test-split", "all", "--out", str(out),
                    "--set", "optim.epochs=2", "--set", "optim.batch_size=4", "--set", "model.head_hidden=16",
                    "--set", "model.goal_dim=8", "--hidden", "16", "--n-boot", "200"])  # fmt: skip
     assert rc == 0
@@ -107,35 +97,35 @@ def test_privileged_command_trains_both_and_writes_the_table(tiny_world: Path, t
     assert (out / "privileged.md").read_text() in printed
 
 
-def test_privileged_command_bad_input_exits_2(tiny_world: Path, tmp_path: Path, capsys) -> None:
-    assert eval_cli(["privileged", "--data", str(tmp_path / "nope"), "--test", str(tiny_world), "--out", str(tmp_path)]) == 2
+def test_privileged_command_bad_input_exits_2(three_worlds: Path, tmp_path: Path, capsys) -> None:
+    assert eval_cli(["privileged", "--data", str(tmp_path / "nope"), "--test", str(three_worlds), "--out", str(tmp_path)]) == 2
     assert "--data" in capsys.readouterr().err
-    assert eval_cli(["privileged", "--data", str(tiny_world), "--test", str(tiny_world), "--out", str(tmp_path),
+    assert eval_cli(["privileged", "--data", str(three_worlds), "--test", str(three_worlds), "--out", str(tmp_path),
                      "--set", "optim.epochs"]) == 2  # fmt: skip
     assert "KEY=VALUE" in capsys.readouterr().err
-    assert eval_cli(["privileged", "--data", str(tiny_world), "--test", str(tiny_world), "--out", str(tmp_path),
+    assert eval_cli(["privileged", "--data", str(three_worlds), "--test", str(three_worlds), "--out", str(tmp_path),
                      "--hidden", "0"]) == 2  # fmt: skip
     assert "--hidden" in capsys.readouterr().err
-    assert eval_cli(["privileged", "--data", str(tiny_world), "--test", str(tiny_world), "--out", str(tmp_path),
+    assert eval_cli(["privileged", "--data", str(three_worlds), "--test", str(three_worlds), "--out", str(tmp_path),
                      "--inputs", "rays,lidar"]) == 2  # fmt: skip
     assert "--inputs must name distinct groups" in capsys.readouterr().err
     assert not (tmp_path / "goal-only").exists()
 
 
-def test_privileged_command_refuses_a_dataset_its_world_no_longer_reproduces(tiny_world: Path, tmp_path: Path,
+def test_privileged_command_refuses_a_dataset_its_world_no_longer_reproduces(three_worlds: Path, tmp_path: Path,
                                                                              capsys) -> None:
     import shutil
 
     data = tmp_path / "changed"
-    shutil.copytree(tiny_world, data, ignore=shutil.ignore_patterns(".cache"))
+    shutil.copytree(three_worlds, data, ignore=shutil.ignore_patterns(".cache"))
     manifest = json.loads((data / "manifest.json").read_text())
-    test_id = Dataset.open(tiny_world).split_ids("test")[0]
+    test_id = Dataset.open(three_worlds).split_ids("test")[0]
     for r in manifest["trajectories"]:
         if r["id"] == test_id:
             r["meta"]["world_seed"] += 1  # another world than the one that made these poses
     (data / "manifest.json").write_text(json.dumps(manifest))
     out = tmp_path / "p"
-    assert eval_cli(["privileged", "--data", str(tiny_world), "--test", str(data), "--out", str(out)]) == 2
+    assert eval_cli(["privileged", "--data", str(three_worlds), "--test", str(data), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "re-simulated pose at tick 0" in err and "re-synthesize" in err and "Traceback" not in err
     assert not (out / "goal-only").exists()  # refused before anything trained

@@ -28,18 +28,9 @@ def test_ridge_recovers_a_linear_map_and_r2_is_the_textbook_one() -> None:
     assert acc["accuracy"] > 0.95 and acc["classes"] == 2
 
 
-@pytest.fixture(scope="module")
-def world_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from training.world.synth import synthesize
-
-    out = tmp_path_factory.mktemp("probe-world") / "sim"
-    synthesize(out, worlds=3, ticks=30, seed=5, workers=1, progress=False)
-    return out
-
-
-def test_labels_come_from_the_world_and_a_changed_world_is_refused(world_data: Path) -> None:
-    ds = Dataset.open(world_data)
-    d = probe_data(world_data, "all")
+def test_labels_come_from_the_world_and_a_changed_world_is_refused(three_worlds: Path) -> None:
+    ds = Dataset.open(three_worlds)
+    d = probe_data(three_worlds, "all")
     tid = ds.ids[0]
     tr = ds.trajectory(tid)
     first = d.labels["world"] == ds.manifest.trajectories[0].group
@@ -55,10 +46,10 @@ def test_labels_come_from_the_world_and_a_changed_world_is_refused(world_data: P
         simulate_labels(seed, len(tr), wrong)
 
 
-def test_probe_cli_writes_the_table(world_data: Path, tmp_path: Path, capsys) -> None:
-    a, _ = save_encoder(tmp_path / "a.safetensors", world_data, seed=1)
-    b, _ = save_encoder(tmp_path / "b.safetensors", world_data, seed=2)
-    rc = eval_cli(["probe", "--data", str(world_data), "--fit-split", "all", "--eval-split", "all",
+def test_probe_cli_writes_the_table(three_worlds: Path, tmp_path: Path, capsys) -> None:
+    a, _ = save_encoder(tmp_path / "a.safetensors", three_worlds, seed=1)
+    b, _ = save_encoder(tmp_path / "b.safetensors", three_worlds, seed=2)
+    rc = eval_cli(["probe", "--data", str(three_worlds), "--fit-split", "all", "--eval-split", "all",
                    "--encoder", f"vanp={a}", "--encoder", f"random={b}", "--out", str(tmp_path / "p")])  # fmt: skip
     assert rc == 0
     rep = json.loads((tmp_path / "p" / "probes.json").read_text())
