@@ -25,8 +25,8 @@ import importlib.util
 import json
 import logging
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -168,6 +168,10 @@ class Recipe:
     ds_over: list[str]
     ds_cfg: Any  # DownstreamConfig
     dagger: list[DaggerRound]
+    quick: bool = False
+    # ``--pretext-set`` / ``--downstream-set`` overrides on top of the plan's (already inside ``plan``).
+    pretext_set: tuple[str, ...] = ()
+    downstream_set: tuple[str, ...] = ()
 
     @property
     def encoder(self) -> Path:
@@ -221,10 +225,13 @@ class DaggerRound:
 
 
 def recipe(out: Path, work: Path | None = None, quick: bool = False, dagger_rounds: int | None = None,
-           dagger_beta: float | None = None, dagger_worlds: int | None = None) -> Recipe:
+           dagger_beta: float | None = None, dagger_worlds: int | None = None,
+           pretext_set: Sequence[str] = (), downstream_set: Sequence[str] = ()) -> Recipe:
     """The default model's recipe for ``--out`` (no training): world settings and resolved configs.
 
     ``dagger_*`` left ``None`` take the plan's (``FULL``: the rounds the committed default model was built with).
+    ``pretext_set`` / ``downstream_set``: ``key=value`` overrides after the plan's (experiments on the recipe;
+    they change the stages' digests like any config change, so a cached stage is rebuilt, not reused).
 
     A committed artifact's ``build.json`` records :meth:`Recipe.digests`; a test recomputes them from
     the code, so a change to the world, a config or the plan says "rebuild the default model".
@@ -236,6 +243,10 @@ def recipe(out: Path, work: Path | None = None, quick: bool = False, dagger_roun
     from training.world.synth import local_goal_provenance
 
     plan = QUICK if quick else FULL
+    pretext_set, downstream_set = tuple(pretext_set), tuple(downstream_set)
+    if pretext_set or downstream_set:
+        plan = replace(plan, pretext_overrides=(*plan.pretext_overrides, *pretext_set),
+                       downstream_overrides=(*plan.downstream_overrides, *downstream_set))
     out = Path(out)
     work = Path(work) if work else out.parent / f"{out.name}.work"
     data, runs = work / "data", work / "runs"
@@ -263,13 +274,15 @@ def recipe(out: Path, work: Path | None = None, quick: bool = False, dagger_roun
         dagger.append(DaggerRound(
             round=r, beta=beta**r, worlds=n_worlds, ticks=plan.ticks, seed=plan.seed * 1000 + 500 + r, data=r_data,
             ds_over=r_over, ds_cfg=load_config(DownstreamConfig, CONFIGS / plan.downstream_config, r_over)))  # fmt: skip
-    return Recipe(plan, out, work, data, runs, world_key, pre_over, pre_cfg, ds_over, ds_cfg, dagger)
+    return Recipe(plan, out, work, data, runs, world_key, pre_over, pre_cfg, ds_over, ds_cfg, dagger, quick,
+                  pretext_set, downstream_set)
 
 
 def build_default_model(
     out: Path, work: Path | None = None, quick: bool = False, threads: int = 0, export: bool = True,
     resume: bool = False,
     dagger_rounds: int | None = None, dagger_beta: float | None = None, dagger_worlds: int | None = None,
+    pretext_set: Sequence[str] = (), downstream_set: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Run (or reuse) every stage; returns a summary with paths, timings and whether ONNX was exported.
 
@@ -286,7 +299,7 @@ def build_default_model(
 
     if threads > 0:
         torch.set_num_threads(threads)
-    rec = recipe(out, work, quick, dagger_rounds, dagger_beta, dagger_worlds)
+    rec = recipe(out, work, quick, dagger_rounds, dagger_beta, dagger_worlds, pretext_set, downstream_set)
     plan, out, work, data, runs = rec.plan, rec.out, rec.work, rec.data, rec.runs
     has_export = export and importlib.util.find_spec("export.onnx_export") is not None
     stages = Stages(work, (4 if has_export else 3) + 2 * len(rec.dagger))
@@ -388,7 +401,7 @@ def write_build_record(rec: Recipe, dagger: list[dict[str, Any]]) -> Path:
     from training.checkpoint import git_revision
 
     argv = ["vanp-train", "default-model", "--out", str(rec.out)]
-    if rec.plan is QUICK:
+    if rec.quick:
         argv.append("--quick")
     if len(rec.dagger) != rec.plan.dagger_rounds:
         argv += ["--dagger-rounds", str(len(rec.dagger))]
@@ -396,6 +409,8 @@ def write_build_record(rec: Recipe, dagger: list[dict[str, Any]]) -> Path:
         argv += ["--dagger-beta", str(rec.dagger[0].beta)]
     if rec.dagger and rec.dagger[0].worlds != rec.plan.dagger_worlds:
         argv += ["--dagger-worlds", str(rec.dagger[0].worlds)]
+    argv += [a for kv in rec.pretext_set for a in ("--pretext-set", kv)]
+    argv += [a for kv in rec.downstream_set for a in ("--downstream-set", kv)]
     record = {"format": "vanp-default-model-build/1", "command": " ".join(argv), "plan": asdict(rec.plan),
               "digests": rec.digests(), "dagger_rounds": len(dagger),
               "dagger": [{k: v for k, v in d.items() if k in ("round", "beta", "worlds")} for d in dagger],
@@ -436,6 +451,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         f"beta**r (default: {FULL.dagger_beta})")
     parser.add_argument("--dagger-worlds", type=int, help=f"new worlds per DAgger round (default: {FULL.dagger_worlds}; "
                         f"--quick: {QUICK.dagger_worlds})")
+    parser.add_argument("--pretext-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a pretext config override after the plan's, e.g. model.encoder.small_width=16 (repeatable)")
+    parser.add_argument("--downstream-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a downstream (and DAgger round) config override after the plan's, e.g. "
+                             "model.mode=finetune (repeatable)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -443,7 +463,8 @@ def run(args: argparse.Namespace) -> int:
     work = Path(args.work) if args.work else None
     summary = build_default_model(Path(args.out), work, args.quick, args.threads, export=not args.no_export,
                                   resume=args.resume, dagger_rounds=args.dagger_rounds,
-                                  dagger_beta=args.dagger_beta, dagger_worlds=args.dagger_worlds)
+                                  dagger_beta=args.dagger_beta, dagger_worlds=args.dagger_worlds,
+                                  pretext_set=args.pretext_set, downstream_set=args.downstream_set)
     if summary["exported"]:
         print(f"default model ready: {summary['artifact']}/policy.onnx ({summary['wall_s']} s)")
     else:

@@ -107,6 +107,31 @@ def test_default_model_recipe_digests_cover_the_dagger_rounds(tmp_path: Path) ->
     assert command(dagger_rounds=1, dagger_worlds=7).endswith("--dagger-worlds 7")
 
 
+def test_default_model_config_overrides_reach_their_stages_digests_and_command(tmp_path: Path, capsys) -> None:
+    """``--pretext-set`` / ``--downstream-set`` (recipe experiments) land in the stage configs after the plan's
+    overrides, rebuild what they touch (and only that), and are written into ``build.json``'s command."""
+    from training.default_model import FULL, recipe, write_build_record
+
+    out = tmp_path / "default"
+    plain = recipe(out)
+    over = recipe(out, pretext_set=["model.encoder.small_width=16"], downstream_set=["model.mode=finetune"])
+    assert plain.pre_cfg.model.encoder.small_width == 8 and over.pre_cfg.model.encoder.small_width == 16
+    assert plain.ds_cfg.model.mode == "frozen" and over.ds_cfg.model.mode == "finetune"
+    assert all(r.ds_cfg.model.mode == "finetune" for r in over.dagger)  # every DAgger round retrains the same way
+    a, b = plain.digests(), over.digests()
+    assert a["world"] == b["world"] and all(a[k] != b[k] for k in a if k != "world")
+    only_ds = recipe(out, downstream_set=["optim.epochs=3"]).digests()
+    assert only_ds["pretext"] == a["pretext"] and only_ds["downstream"] != a["downstream"]
+    assert plain.plan is FULL  # no override: the committed default's plan, untouched
+    out.mkdir()
+    build = json.loads(write_build_record(over, []).read_text())
+    assert build["command"].endswith("--pretext-set model.encoder.small_width=16 --downstream-set model.mode=finetune")
+    assert build["plan"]["downstream_overrides"][-1] == "model.mode=finetune"
+    assert train_cli(["default-model", "--out", str(tmp_path / "x"), "--quick", "--no-export",
+                      "--downstream-set", "model.no_such_key=1"]) == 2
+    assert "no_such_key" in capsys.readouterr().err
+
+
 def test_default_model_refuses_bad_dagger_settings(tmp_path: Path) -> None:
     from training.default_model import recipe
     from training.errors import UserError
