@@ -142,3 +142,27 @@ def test_a_new_export_replaces_an_existing_artifact_atomically(tmp_path: Path) -
     _move_into_place(new, out)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == {"policy.onnx": b"new"}
     assert [p.name for p in out.parent.iterdir()] == ["tiny"]
+
+
+def test_the_cli_defaults_are_the_library_constants() -> None:
+    """``export/cli.py`` spells the defaults out (export.checks imports torch; --help must not): they must stay the
+    library's, or ``vanp-export`` and ``export_artifact`` would calibrate and judge int8 differently."""
+    from export import checks
+    from export.cli import build_parser
+
+    args = build_parser().parse_args(["--checkpoint", "c", "--data", "d", "--out", "o"])
+    assert args.n_calib == checks.N_CALIB and args.int8_tolerance == checks.INT8_MAX_ABS
+
+
+def test_calib_cost_reports_windows_time_and_memory(tiny_artifact: Path, tiny_artifact_data: Path) -> None:
+    """``bench/calib_cost.py`` as a user runs it: one JSON line, the windows capped at the split's size."""
+    import json
+
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run([sys.executable, str(root / "bench" / "calib_cost.py"), "--model", str(tiny_artifact),
+                           "--data", str(tiny_artifact_data), "--n", "100000"],
+                          capture_output=True, text=True, timeout=300, cwd=root)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rep = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert 0 < rep["windows"] < 100000 and rep["calibration_s"] > 0
+    assert rep["peak_rss_mib"] >= rep["rss_after_loading_windows_mib"] > 0 and rep["cpu_class"]
