@@ -277,6 +277,7 @@ def test_cli_end_to_end_inproc(tmp_path: Path, capsys: pytest.CaptureFixture[str
     report = json.loads((out / "drive.json").read_text())
     assert set(report["drivers"]) == {"expert", "pursuit-1.5m", "tiny"}
     assert report["drivers"]["expert"]["aggregate"]["worlds"] == 1
+    assert report["config"]["world"] == "default" and report["config"]["blocked_turn"] is True
     assert (out / "tiny" / "world900000.png").is_file() and (out / "tiny" / "world900000.gif").is_file()
     assert (out / "expert" / "world900000.png").is_file()
     assert "| expert" in (out / "drive.md").read_text()

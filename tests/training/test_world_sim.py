@@ -125,6 +125,41 @@ def test_closed_loop_world_counts_and_blocks_collisions() -> None:
     assert world.t == pytest.approx(world.tick * 0.25)
 
 
+def _pressed(config: WorldConfig) -> World:
+    """World 42 with the robot driven straight until a move is blocked, then pushed on until flush."""
+    world = World(config)
+    world.reset(42)
+    for _ in range(200):
+        if world.step(2.0, 0.0).collisions:
+            for _ in range(8):  # creep closer: from rest, the first substep's move is shorter than the gap left
+                world.step(0.5, 0.0)
+            return world
+    raise AssertionError("never blocked")
+
+
+def test_a_blocked_robot_still_turns_and_can_drive_away() -> None:
+    """A move blocked by an overlap undoes only the translation: the robot (a disc) turns on the spot while
+    pressed, each blocked substep still counted, and once it faces away it drives off. ``blocked_turn=False``
+    (the legacy world) undoes the turn too, so a pressed robot commanded to turn while pushing stays as it is."""
+    world = _pressed(WorldConfig())
+    xy, yaw = world.gt_pose[:2].copy(), float(world.gt_pose[2])
+    before = world.collisions
+    info = world.step(0.5, 1.5)  # push forward while turning left
+    assert info.collisions > 0 and world.collisions > before  # still counted
+    assert float(world.gt_pose[2]) > yaw + 0.05  # it turned (and, facing along the surface, may slip off)
+    assert world.layout.static.sdf(world.gt_pose[:2]) >= world.limits.radius - 1e-9  # never inside
+    for _ in range(12):  # keep turning on the spot (~3 s) until it faces away, then drive off
+        world.step(0.0, 1.5)
+    moved = [world.step(0.5, 0.0).collisions for _ in range(4)]
+    assert moved[-1] == 0 and np.hypot(*(world.gt_pose[:2] - xy)) > 0.1
+
+    legacy = _pressed(WorldConfig(blocked_turn=False))
+    pose = legacy.gt_pose.copy()
+    assert legacy.step(0.5, 1.5).collisions > 0
+    assert np.array_equal(legacy.gt_pose, pose)  # the whole move undone, turn included
+    assert WorldConfig.legacy().blocked_turn is False and WorldConfig().blocked_turn is True
+
+
 def test_layouts_keep_passages_and_differ_by_seed() -> None:
     cfg = WorldConfig()
     a = generate_layout(cfg, np.random.default_rng(1), np.random.default_rng(2))

@@ -2,8 +2,8 @@
 
 Usable without the expert: a learned policy can drive it the same way. One ``step`` is one 4 Hz
 tick (0.25 s) made of five 20 Hz physics substeps; every substep moves the robot, checks it
-against static surfaces and pedestrians (an overlapping move is undone and counted as a
-collision), then moves the pedestrians. Pixels come from a per-process renderer that is dressed
+against static surfaces and pedestrians (an overlapping move's translation is undone, its turn kept,
+and it is counted as a collision; ``WorldConfig.blocked_turn``), then moves the pedestrians. Pixels come from a per-process renderer that is dressed
 lazily on the first ``render()`` after a ``reset`` (runs without pixels never touch OpenGL).
 """
 
@@ -109,7 +109,7 @@ class World:
             log.odom_vel.append(self.robot.odom_vel.copy())
             hit = self._overlap()
             if hit is not None:
-                self.robot.block(prev)
+                self.robot.block(prev, keep_turn=self.config.blocked_turn)
                 hits += 1
                 first = first or hit
             self.crowd.step(dt, self.robot.pose[:2], self.limits.radius)

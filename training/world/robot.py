@@ -107,10 +107,18 @@ class Robot:
         self.odom[:] = _arc_scalar(*(float(c) for c in self.odom), float(self.odom_vel[0]), float(self.odom_vel[1]), dt)
         return prev
 
-    def block(self, prev_pose: np.ndarray) -> None:
-        """Undo a substep that would have overlapped something: the body stops where it was."""
-        self.pose[:] = prev_pose
-        self.vel[:] = 0.0
+    def block(self, prev_pose: np.ndarray, keep_turn: bool = True) -> None:
+        """Undo a substep that would have overlapped something: the body stops where it was.
+
+        ``keep_turn``: only the translation is undone; the heading and turn rate the substep reached stay
+        (the footprint is a disc, so a turn cannot cause the overlap). Otherwise the whole move is undone.
+        """
+        if keep_turn:
+            self.pose[:2] = prev_pose[:2]
+            self.vel[0] = 0.0
+        else:
+            self.pose[:] = prev_pose
+            self.vel[:] = 0.0
 
 
 def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:

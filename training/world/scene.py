@@ -38,11 +38,16 @@ class WorldConfig:
     unmapped_gap: float = 1.0  # m from an unmapped obstacle to any other surface (the robot can always pass)
     crossing_share: float = 0.6  # pedestrians who walk across the robot's route ahead of it
     non_yielding_share: float = 0.4  # pedestrians who do not step aside for the robot
+    # A 20 Hz move blocked by an overlap keeps its turn: only the translation is undone (the robot is a disc,
+    # so turning never changes its footprint, and a real base pressed against something can still rotate).
+    # False: the whole move is undone, turn included (the world before; a pressed robot could never turn away).
+    blocked_turn: bool = True
 
     @classmethod
     def legacy(cls) -> WorldConfig:
         """The world before unmapped obstacles and pedestrian roles (expert-drawn goals): for comparisons."""
-        return cls(n_far_goals=0, unmapped_per_route=(0, 0), crossing_share=0.0, non_yielding_share=0.0)
+        return cls(n_far_goals=0, unmapped_per_route=(0, 0), crossing_share=0.0, non_yielding_share=0.0,
+                   blocked_turn=False)
 
 
 # Slot capacities of the renderer's fixed MuJoCo model; layouts never exceed them.

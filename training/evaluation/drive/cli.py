@@ -44,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world", choices=("default", "legacy"), default="default",
                         help="default: worlds with unmapped obstacles on the routes and crossing, non-yielding "
                         "pedestrians; legacy: the world before them (WorldConfig.legacy)")
+    parser.add_argument("--blocked-turn", choices=("on", "off"), help="a move blocked by an overlap keeps its "
+                        "turn (on: the default world) or is undone whole (off: legacy, and every table measured "
+                        "before the collision response changed)")  # fmt: skip
     parser.add_argument("--latency-ms", type=float, default=0.0, help="answers execute this late, simulated ms "
                         "(rounded to the 50 ms physics step)")  # fmt: skip
     parser.add_argument("--camera-hz", type=float, default=10.0, help="camera rate: 20, 10, 5 or 4 (default: 10)")
@@ -113,10 +116,12 @@ def run(args: argparse.Namespace) -> int:
     seconds = 60.0 * args.minutes
     from training.world.scene import WorldConfig
 
+    world = WorldConfig.legacy() if args.world == "legacy" else WorldConfig()
+    if args.blocked_turn:
+        world = replace(world, blocked_turn=args.blocked_turn == "on")
     cfg = DriveConfig(seconds=seconds, camera_hz=args.camera_hz, latency_s=args.latency_ms / 1000.0,
                       lookahead_m=args.lookahead_m, timeout_factor=args.timeout_factor,
-                      stop_on_collision=args.stop_on_collision,
-                      world=WorldConfig.legacy() if args.world == "legacy" else WorldConfig())
+                      stop_on_collision=args.stop_on_collision, world=world)
     seeds = [world_seed(args.seed, i) for i in range(args.worlds)]
     t0 = time.perf_counter()
     # The expert drives 1.5x longer than the others, so a driver faster than it does not run out of goals.
@@ -182,7 +187,8 @@ def run(args: argparse.Namespace) -> int:
         record(name, logs, wall, via)
         log.info("%s: %d worlds x %.0f s in %.0f s wall", name, len(seeds), seconds, wall)
     summary = {
-        "config": {"worlds": args.worlds, "seed": args.seed, "world_seeds": seeds, "world": args.world, "minutes": args.minutes,
+        "config": {"worlds": args.worlds, "seed": args.seed, "world_seeds": seeds, "world": args.world,
+                   "blocked_turn": world.blocked_turn, "minutes": args.minutes,
                    "via": args.via, "latency_ms": args.latency_ms, "camera_hz": args.camera_hz,
                    "lookahead_m": args.lookahead_m, "pursuit_lookahead_m": args.pursuit_lookahead_m,
                    "timeout_factor": args.timeout_factor, "stop_on_collision": args.stop_on_collision,
