@@ -70,7 +70,8 @@ FULL = Plan(
     downstream_overrides=("optim.epochs=50",),
     dagger_rounds=1,
     dagger_beta=0.5,
-    dagger_worlds=20,
+    # 60 new worlds in the one round: of the candidates, the most goals reached on 60 held-out worlds (docs/drive.md, stop 25).
+    dagger_worlds=60,
 )  # fmt: skip
 QUICK = Plan(
     worlds=4,

@@ -406,3 +406,35 @@ def _room(seed: int) -> bool:
     pts = np.stack([ahead(pose, d) + off for d in np.linspace(0, 8.5, 18)
                     for off in (np.array([-np.sin(pose[2]), np.cos(pose[2])]) * s for s in (-2.5, 0.0, 2.5))])
     return bool((w.layout.static.sdf(pts) > 0.6).all())
+
+
+def test_checkpoint_driver_answers_with_its_own_thread_count(tiny_policy_checkpoint: Path) -> None:
+    """A checkpoint's answers are computed with the driver's torch thread count whatever the process is set to
+    (a training stage before it in one process leaves 1 thread), and the process's count is given back: a DAgger
+    round must drive the same worlds whether the stages before it ran in this process or came from the cache."""
+    import torch
+
+    from training.evaluation.drive.drivers import CheckpointDriver, encode_jpeg
+
+    driver = CheckpointDriver(tiny_policy_checkpoint, threads=1)
+    seen: list[int] = []
+    forward = driver.model.forward
+    driver.model.forward = lambda *a, **k: (seen.append(torch.get_num_threads()), forward(*a, **k))[1]  # type: ignore[method-assign]
+    spec = driver.contract.input
+    rng = np.random.default_rng(0)
+    jpegs = [encode_jpeg(rng.integers(0, 256, (spec.height, spec.width, 3), dtype=np.uint8)) for _ in range(spec.n_frames)]
+    before = torch.get_num_threads()
+    answers = []
+    try:
+        for process_threads in (2, 1):
+            torch.set_num_threads(process_threads)
+            driver.start("t")
+            plan = None
+            for k, j in enumerate(jpegs):
+                plan = driver.frame(Frame(t=k / 4, jpeg=j, slot=k, goal=np.array([3.0, 0.2])))
+            assert plan is not None and torch.get_num_threads() == process_threads  # given back
+            answers.append(plan.angular.copy())
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [1, 1]  # one answer per pass, each computed with the driver's 1 thread
+    np.testing.assert_array_equal(answers[0], answers[1])

@@ -33,6 +33,9 @@ from training.world.scene import WorldConfig
 
 log = logging.getLogger(__name__)
 
+#: torch threads a policy checkpoint drives a DAgger round with, whatever the process is set to.
+DAGGER_THREADS = 2
+
 
 def dagger_run(seed: int, ticks: int, driver: Driver, beta: float, *, lookahead_m: float = 4.0,
                config: WorldConfig | None = None) -> tuple[RunResult, dict[str, Any]]:
@@ -130,7 +133,9 @@ def policy_driver(policy: str) -> Driver:
     if not p.exists():
         raise UserError(f"--policy {policy}: no such file or directory")
     if p.suffix == ".safetensors":
-        return CheckpointDriver(p, name="policy")
+        # A fixed thread count, not the process's: see CheckpointDriver. 2 is the two-core machine's count, with
+        # which the committed default model's DAgger round was driven.
+        return CheckpointDriver(p, name="policy", threads=DAGGER_THREADS)
     from training.evaluation.drive.transports import InprocDriver
 
     return InprocDriver(p, name="policy")

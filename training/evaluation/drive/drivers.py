@@ -151,12 +151,17 @@ class CheckpointDriver:
 
     all_frames = False
 
-    def __init__(self, checkpoint: Path | str, name: str | None = None) -> None:
+    def __init__(self, checkpoint: Path | str, name: str | None = None, threads: int = 1) -> None:
         import torch
 
         from training.policy_checkpoint import load_policy
 
         self._torch = torch
+        # Answers are computed with this many torch threads whatever the process is set to: another count changes
+        # the float bits, which a closed loop amplifies into another path, so a DAgger round run after a training
+        # stage in one process (the downstream config sets 1 thread) would drive other worlds than the same round
+        # run alone from cached stages.
+        self.threads = threads
         self.model, self.contract, _ = load_policy(checkpoint)
         self.vision = bool(self.model.use_images)
         self.tau_p = self.contract.input.n_frames if self.vision else 1
@@ -183,8 +188,15 @@ class CheckpointDriver:
             frames = np.zeros((1, spec.n_frames, spec.height, spec.width, 3), np.uint8)
         self.stats.slots += 1
         torch = self._torch
-        with torch.no_grad():
-            out = self.model(torch.from_numpy(frames), torch.from_numpy(np.asarray(frame.goal, np.float32)[None]))
+        prev = torch.get_num_threads()
+        if prev != self.threads:
+            torch.set_num_threads(self.threads)
+        try:
+            with torch.no_grad():
+                out = self.model(torch.from_numpy(frames), torch.from_numpy(np.asarray(frame.goal, np.float32)[None]))
+        finally:
+            if prev != self.threads:
+                torch.set_num_threads(prev)
         vel = denormalize_actions(out[0].numpy(), self.contract.actions).astype(np.float64)  # (τF, 2)
         dt = self.contract.dt
         return Plan(vel[:, 0], vel[:, 1], dt, integrate_unicycle(vel, dt))
