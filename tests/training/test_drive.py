@@ -263,6 +263,29 @@ def test_cli_bad_arguments_exit_2_with_one_line(tmp_path: Path, capsys: pytest.C
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--via" in err[0]
+    with pytest.raises(SystemExit) as exc:
+        evaluate(["drive", "--blocked-turn", "maybe", "--baselines", "pursuit"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--blocked-turn" in err[0]
+
+
+def test_cli_blocked_turn_off_is_the_old_collision_response_and_is_recorded(tmp_path: Path) -> None:
+    """``--blocked-turn off`` reproduces the tables measured before the collision response changed: pursuit pressed
+    against what it ran into can no longer turn off it, so it drives differently, and drive.json says which ran."""
+    import json
+
+    from training.cli import evaluate
+
+    reports = {}
+    for flag in ("on", "off"):
+        out = tmp_path / flag
+        assert evaluate(["drive", "--baselines", "pursuit", "--worlds", "1", "--minutes", "0.5", "--pictures", "0",
+                         "--blocked-turn", flag, "--out", str(out)]) == 0
+        reports[flag] = json.loads((out / "drive.json").read_text())
+    assert reports["on"]["config"]["blocked_turn"] is True and reports["off"]["config"]["blocked_turn"] is False
+    paths = {f: r["drivers"]["pursuit-1.5m"]["goals"] for f, r in reports.items()}
+    assert paths["on"] != paths["off"]  # the response reached the world
 
 
 def test_cli_end_to_end_inproc(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
