@@ -97,7 +97,7 @@ QUICK = Plan(
 # effect: such a key enters a stage's digest only when set to something else (a renamed key enters under
 # its old name, the config's RENAMED table read backwards), so the digest of a committed build.json keeps
 # its meaning across renames.
-_ADDED_KEYS = {"pretext": {"run.runs_dir": "runs"}, "downstream": {"run.dir": None}}
+_ADDED_KEYS = {"pretext": {"run.runs_dir": "runs"}, "downstream": {"run.dir": None, "model.modes": 1}}
 
 
 def stage_config(cfg: Any) -> dict[str, Any]:
@@ -227,7 +227,7 @@ class DaggerRound:
 
 def recipe(out: Path, work: Path | None = None, quick: bool = False, dagger_rounds: int | None = None,
            dagger_beta: float | None = None, dagger_worlds: int | None = None,
-           pretext_set: Sequence[str] = (), downstream_set: Sequence[str] = ()) -> Recipe:
+           pretext_set: Sequence[str] = (), downstream_set: Sequence[str] = (), worlds: int | None = None) -> Recipe:
     """The default model's recipe for ``--out`` (no training): world settings and resolved configs.
 
     ``dagger_*`` left ``None`` take the plan's (``FULL``: the rounds the committed default model was built with).
@@ -244,6 +244,10 @@ def recipe(out: Path, work: Path | None = None, quick: bool = False, dagger_roun
     from training.world.synth import local_goal_provenance
 
     plan = QUICK if quick else FULL
+    if worlds is not None:
+        if worlds < 4:
+            raise UserError(f"--worlds must be >= 4 (train, val and test splits need worlds of their own), got {worlds}")
+        plan = replace(plan, worlds=worlds)
     pretext_set, downstream_set = tuple(pretext_set), tuple(downstream_set)
     if pretext_set or downstream_set:
         plan = replace(plan, pretext_overrides=(*plan.pretext_overrides, *pretext_set),
@@ -283,7 +287,7 @@ def build_default_model(
     out: Path, work: Path | None = None, quick: bool = False, threads: int = 0, export: bool = True,
     resume: bool = False,
     dagger_rounds: int | None = None, dagger_beta: float | None = None, dagger_worlds: int | None = None,
-    pretext_set: Sequence[str] = (), downstream_set: Sequence[str] = (),
+    pretext_set: Sequence[str] = (), downstream_set: Sequence[str] = (), worlds: int | None = None,
 ) -> dict[str, Any]:
     """Run (or reuse) every stage; returns a summary with paths, timings and whether ONNX was exported.
 
@@ -300,7 +304,7 @@ def build_default_model(
 
     if threads > 0:
         torch.set_num_threads(threads)
-    rec = recipe(out, work, quick, dagger_rounds, dagger_beta, dagger_worlds, pretext_set, downstream_set)
+    rec = recipe(out, work, quick, dagger_rounds, dagger_beta, dagger_worlds, pretext_set, downstream_set, worlds)
     plan, out, work, data, runs = rec.plan, rec.out, rec.work, rec.data, rec.runs
     has_export = export and importlib.util.find_spec("export.onnx_export") is not None
     stages = Stages(work, (4 if has_export else 3) + 2 * len(rec.dagger))
@@ -404,6 +408,8 @@ def write_build_record(rec: Recipe, dagger: list[dict[str, Any]]) -> Path:
     argv = ["vanp-train", "default-model", "--out", str(rec.out)]
     if rec.quick:
         argv.append("--quick")
+    if rec.plan.worlds != (QUICK if rec.quick else FULL).worlds:
+        argv += ["--worlds", str(rec.plan.worlds)]
     if len(rec.dagger) != rec.plan.dagger_rounds:
         argv += ["--dagger-rounds", str(len(rec.dagger))]
     if rec.dagger and rec.dagger[0].beta != rec.plan.dagger_beta:
@@ -445,6 +451,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-export", action="store_true", help="stop after the policy checkpoint (no ONNX)")
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted pretext / downstream stage from its checkpoint (exact) instead of restarting it")
+    parser.add_argument("--worlds", type=int, help=f"built-in world runs for behaviour cloning and pretext "
+                        f"(default: {FULL.worlds}; --quick: {QUICK.worlds})")
     parser.add_argument("--dagger-rounds", type=int, help="DAgger rounds after behaviour cloning: the policy drives, "
                         f"the expert labels, the policy retrains on the aggregate (default: {FULL.dagger_rounds}; "
                         f"--quick: {QUICK.dagger_rounds})")
@@ -464,7 +472,7 @@ def run(args: argparse.Namespace) -> int:
     work = Path(args.work) if args.work else None
     summary = build_default_model(Path(args.out), work, args.quick, args.threads, export=not args.no_export,
                                   resume=args.resume, dagger_rounds=args.dagger_rounds,
-                                  dagger_beta=args.dagger_beta, dagger_worlds=args.dagger_worlds,
+                                  dagger_beta=args.dagger_beta, dagger_worlds=args.dagger_worlds, worlds=args.worlds,
                                   pretext_set=args.pretext_set, downstream_set=args.downstream_set)
     if summary["exported"]:
         print(f"default model ready: {summary['artifact']}/policy.onnx ({summary['wall_s']} s)")

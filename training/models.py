@@ -298,10 +298,34 @@ class PolicyConfig:
     # "unit": the (distance, bearing) pair is divided by its norm (+6e-6) before the goal MLP, inside the
     # graph, as the authors' code does (goal definition ``reference``); robots still send polar m / rad.
     goal_normalization: str = "none"
+    # Trajectory hypotheses K: 1 = one regressed trajectory (the paper). K > 1: the head proposes K
+    # trajectories and a score for each, trained winner-takes-all (:func:`multimodal_loss`), and the
+    # graph answers with the best-scored one. Regression on one trajectory averages an expert that passes
+    # an obstacle sometimes on the left and sometimes on the right into a path straight through it.
+    modes: int = 1
 
     def to_json(self) -> dict[str, Any]:
         """Plain dict."""
         return asdict(self)
+
+
+#: Multimodal head: the share of the regression loss spread over every hypothesis (relaxed
+#: winner-takes-all, so no hypothesis is left untrained), and the weight of the hypothesis-score
+#: cross-entropy next to the (normalized-action) MSE.
+WTA_EPSILON = 0.05
+MODE_SCORE_WEIGHT = 0.1
+
+
+def multimodal_loss(trajs: torch.Tensor, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """(B, K, τF, 2) hypotheses + (B, K) scores vs (B, τF, 2) target -> relaxed winner-takes-all loss.
+
+    The hypothesis closest to the target (per-sample MSE) takes most of the regression gradient, and the
+    scores learn, by cross-entropy, which hypothesis that was.
+    """
+    err = (trajs - target[:, None]).pow(2).mean(dim=(2, 3))  # (B, K)
+    best = err.detach().argmin(dim=1)  # (B,)
+    reg = (1.0 - WTA_EPSILON) * err.gather(1, best[:, None]).mean() + WTA_EPSILON * err.mean()
+    return reg + MODE_SCORE_WEIGHT * nn.functional.cross_entropy(logits, best)
 
 
 class PolicyModel(nn.Module):
@@ -319,7 +343,11 @@ class PolicyModel(nn.Module):
             seeded(s, 3, lambda: kaiming_transformer(self.history.transformer))
         goal_in = 2 if cfg.goal_normalization == "unit" else 3
         self.goal_mlp = seeded(s, 4, lambda: mlp([goal_in, cfg.goal_dim, cfg.goal_dim], final_act=True))
-        head = seeded(s, 5, lambda: mlp([d + cfg.goal_dim, cfg.head_hidden, cfg.head_hidden, cfg.horizon * 2]))
+        if cfg.modes < 1:
+            raise ValueError(f"modes must be >= 1, got {cfg.modes}")
+        # K > 1: K trajectories (K * τF * 2) then K scores
+        n_out = cfg.horizon * 2 if cfg.modes == 1 else cfg.modes * (cfg.horizon * 2 + 1)
+        head = seeded(s, 5, lambda: mlp([d + cfg.goal_dim, cfg.head_hidden, cfg.head_hidden, n_out]))
         if not cfg.use_images:  # the same head minus the image columns: identical weights on the goal inputs
             first = nn.Linear(cfg.goal_dim, cfg.head_hidden)
             with torch.no_grad():
@@ -332,14 +360,30 @@ class PolicyModel(nn.Module):
         """(B, H, W, 3) uint8 -> (B, d) per-frame embeddings (``encoder.onnx``)."""
         return self.frame_encoder.forward_uint8(frames_uint8)
 
-    def decode(self, embeddings: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """(B, τP, d) embeddings + (B, 2) goal -> (B, τF, 2) normalized actions (``head.onnx``)."""
+    def _head_out(self, embeddings: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         if self.cfg.goal_normalization == "unit":  # the authors' unit (r, θ) vector; in the exported graph too
             g = self.goal_mlp(goal / (torch.linalg.vector_norm(goal, dim=-1, keepdim=True) + 6e-6))
         else:
             g = self.goal_mlp(goal_features(goal))
         z = torch.cat([self.history(embeddings), g], dim=-1) if self.use_images else g
-        return self.head(z).view(-1, self.cfg.horizon, 2)  # (B, τF, 2)
+        return self.head(z)
+
+    def decode_modes(self, embeddings: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every hypothesis: (B, K, τF, 2) normalized actions and (B, K) scores (K = ``cfg.modes``; K = 1: scores 0)."""
+        out = self._head_out(embeddings, goal)
+        k, n = self.cfg.modes, self.cfg.horizon * 2
+        if k == 1:
+            return out.view(-1, 1, self.cfg.horizon, 2), out.new_zeros((out.shape[0], 1))
+        return out[:, : k * n].reshape(-1, k, self.cfg.horizon, 2), out[:, k * n :]  # (B, K, τF, 2), (B, K)
+
+    def decode(self, embeddings: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """(B, τP, d) embeddings + (B, 2) goal -> (B, τF, 2) normalized actions (``head.onnx``): the
+        best-scored hypothesis when ``cfg.modes`` > 1."""
+        if self.cfg.modes == 1:
+            return self._head_out(embeddings, goal).view(-1, self.cfg.horizon, 2)  # (B, τF, 2)
+        trajs, scores = self.decode_modes(embeddings, goal)
+        best = scores.argmax(dim=1)[:, None, None, None].expand(-1, 1, self.cfg.horizon, 2)  # (B, 1, τF, 2)
+        return torch.gather(trajs, 1, best).squeeze(1)  # (B, τF, 2)
 
     def forward(self, frames_uint8: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """(B, τP, H, W, 3) uint8 + (B, 2) -> (B, τF, 2) (``policy.onnx``)."""

@@ -334,3 +334,88 @@ def test_imagenet_weights_found_in_the_torchvision_cache(data_dir: Path, tmp_pat
         assert torch.equal(model.state_dict()["frame_encoder.backbone.conv1.weight"], imagenet_file[1]["conv1.weight"])
     finally:
         torch.hub.set_dir(old)
+
+
+# --------------------------------------------------------------------------------------------
+# Several trajectory hypotheses (model.modes)
+# --------------------------------------------------------------------------------------------
+
+
+def test_multimodal_loss_matches_a_hand_computed_case() -> None:
+    from training.models import MODE_SCORE_WEIGHT, WTA_EPSILON, multimodal_loss
+
+    target = torch.zeros(1, 20, 2)
+    trajs = torch.stack([torch.ones(1, 20, 2), torch.zeros(1, 20, 2)], dim=1)  # (1, 2, 20, 2): errors 1 and 0
+    scores = torch.zeros(1, 2, requires_grad=True)
+    loss = multimodal_loss(trajs, scores, target)
+    # the winner (hypothesis 1) has error 0; the relaxed share spreads eps over the mean error 0.5; CE = log 2
+    expected = (1 - WTA_EPSILON) * 0.0 + WTA_EPSILON * 0.5 + MODE_SCORE_WEIGHT * float(np.log(2.0))
+    assert float(loss.detach()) == pytest.approx(expected, rel=1e-6)
+    loss.backward()
+    assert scores.grad[0, 1] < 0 < scores.grad[0, 0]  # the winner's score is pushed up, the loser's down
+
+
+def _fit_bimodal(modes: int, steps: int = 300) -> tuple[torch.Tensor, torch.Tensor]:
+    """Goal-only policy fit to targets whose ω is +0.8 or -0.8 by a coin the inputs do not show."""
+    from training.models import PolicyConfig, PolicyModel, multimodal_loss
+
+    torch.manual_seed(0)
+    model = PolicyModel(PolicyConfig(use_images=False, goal_dim=16, head_hidden=32, modes=modes), Contract().input)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    rng = np.random.default_rng(0)
+    empty = torch.zeros(64, 6, 0)
+    for _ in range(steps):
+        goal = torch.from_numpy(rng.uniform([2.0, -0.5], [6.0, 0.5], (64, 2)).astype(np.float32))
+        target = torch.zeros(64, 20, 2)
+        target[..., 0] = 0.5
+        target[..., 1] = torch.from_numpy(rng.choice([-0.8, 0.8], 64).astype(np.float32))[:, None]
+        if modes == 1:
+            loss = torch.nn.functional.mse_loss(model.decode(empty, goal), target)
+        else:
+            loss = multimodal_loss(*model.decode_modes(empty, goal), target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    goal = torch.tensor([[4.0, 0.0], [3.0, 0.3]])
+    with torch.no_grad():
+        return model.decode(empty[:2], goal), model.decode_modes(empty[:2], goal)[0]
+
+
+def test_several_hypotheses_keep_both_modes_where_one_regression_averages_them() -> None:
+    one, _ = _fit_bimodal(modes=1)
+    answer, hypotheses = _fit_bimodal(modes=2)
+    assert float(one[..., 1].abs().mean()) < 0.2  # one regressed trajectory: the mean of left and right, ~0
+    assert float(answer[..., 1].abs().mean()) > 0.6  # the answer commits to one side
+    # the two hypotheses are the two sides (one turns left, the other right), for every goal
+    omega = hypotheses[..., 1].mean(dim=2)  # (2, K)
+    assert bool(((omega.max(dim=1).values > 0.6) & (omega.min(dim=1).values < -0.6)).all()), omega
+
+
+def test_multimodal_policy_trains_round_trips_and_exports_its_best_hypothesis(data_dir: Path, tmp_path: Path) -> None:
+    import onnxruntime as ort
+
+    from export.onnx_export import export_policy
+
+    run = train_downstream(tiny_cfg(data_dir, tmp_path, "optim.epochs=1", "model.modes=3"))
+    model, contract, ckpt = load_policy(run / "checkpoints" / "policy.safetensors")
+    assert ckpt.config["policy"]["modes"] == 3 and ckpt.config["downstream"]["model"]["modes"] == 3
+    frames = torch.randint(0, 255, (4, 6, 98, 126, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+    goal = torch.tensor([[4.0, 0.3], [2.0, -0.5], [6.0, 1.0], [1.0, 0.0]])
+    with torch.no_grad():
+        answer = model(frames, goal)
+        emb = model.encode(frames.flatten(0, 1)).view(4, 6, -1)
+        trajs, scores = model.decode_modes(emb, goal)
+    torch.testing.assert_close(answer, trajs[torch.arange(4), scores.argmax(dim=1)], rtol=0, atol=0)
+    (tmp_path / "onnx").mkdir()
+    path = export_policy(model, contract, tmp_path / "onnx")
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    names = [i.name for i in sess.get_inputs()]
+    (got,) = sess.run(None, dict(zip(names, [frames.numpy(), goal.numpy()], strict=True)))
+    np.testing.assert_allclose(got, answer.numpy(), atol=1e-4)
+
+
+def test_modes_below_one_exit_2_naming_the_key(data_dir: Path, tmp_path: Path, capsys) -> None:
+    rc = train_cli(["downstream", f"data.root={data_dir}", f"run.runs_dir={tmp_path}", *TINY, "model.modes=0"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "model.modes" in err and len(err.splitlines()) == 1, err

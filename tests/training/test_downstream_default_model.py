@@ -139,3 +139,22 @@ def test_default_model_refuses_bad_dagger_settings(tmp_path: Path) -> None:
     for kw in ({"dagger_rounds": -1}, {"dagger_beta": 1.5}, {"dagger_worlds": 0}):
         with pytest.raises(UserError, match="--dagger"):
             recipe(tmp_path / "default", **kw)
+
+
+def test_default_model_worlds_flag_rebuilds_from_the_world_and_is_recorded(tmp_path: Path, capsys) -> None:
+    """``--worlds N``: more (or fewer) behaviour-cloning worlds; every stage's digest changes, the command says so,
+    and a count too small for the train / val / test split exits 2 naming the flag."""
+    from training.default_model import FULL, recipe, write_build_record
+
+    out = tmp_path / "default"
+    plain, more = recipe(out).digests(), recipe(out, worlds=FULL.worlds * 3)
+    assert more.plan.worlds == FULL.worlds * 3 and more.plan.dagger_worlds == FULL.dagger_worlds
+    assert all(plain[k] != v for k, v in more.digests().items())  # the world changed: everything after it too
+    assert recipe(out, worlds=FULL.worlds).digests() == plain  # the plan's own count is the plain recipe
+    out.mkdir()
+    build = json.loads(write_build_record(more, []).read_text())
+    assert build["command"] == f"vanp-train default-model --out {out} --worlds {FULL.worlds * 3}"
+    assert build["plan"]["worlds"] == FULL.worlds * 3
+    assert train_cli(["default-model", "--out", str(tmp_path / "x"), "--quick", "--no-export", "--worlds", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--worlds" in err and len(err.splitlines()) == 1, err

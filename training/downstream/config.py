@@ -64,6 +64,9 @@ class DownstreamModelConfig:
     freeze_history: bool = False
     goal_dim: int = 64  # goal MLP width
     head_hidden: int = 256  # head MLP hidden width
+    # Trajectory hypotheses: 1 = one regressed trajectory (the paper); K > 1 = K scored hypotheses trained
+    # winner-takes-all, the best-scored one answered (training.models.PolicyConfig.modes).
+    modes: int = 1
     # Sizes of p_φ + history Transformer for random/imagenet init (default: the paper's ResNet-50; the CPU
     # configs pick the small CNN); with vanp:<ckpt> they come from the checkpoint (these are then ignored,
     # and the resolved sizes are written to the run's config).
@@ -74,6 +77,8 @@ class DownstreamModelConfig:
             raise ConfigError(f"model.kind must be one of {list(KINDS)}, got {self.kind!r}")
         if self.mode not in MODES:
             raise ConfigError(f"model.mode must be one of {list(MODES)}, got {self.mode!r}")
+        if self.modes < 1:
+            raise ConfigError(f"model.modes must be an integer >= 1, got {self.modes!r}")
         if self.frames not in FRAMES:
             raise ConfigError(f"model.frames must be one of {list(FRAMES)}, got {self.frames!r}")
         kind, _, arg = self.init.partition(":")

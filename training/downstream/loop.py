@@ -53,7 +53,7 @@ from training.evaluation.score import (
     summarize,
     trajectory_metrics,
 )
-from training.models import EncoderConfig, PolicyConfig, PolicyModel, count_parameters
+from training.models import EncoderConfig, PolicyConfig, PolicyModel, count_parameters, multimodal_loss
 from training.policy_checkpoint import policy_contract, save_policy
 from training.pretext.checkpoint import load_encoder
 from training.train_state import load_optimizer, optimizer_tensors, restore_rng, rng_tensors
@@ -217,6 +217,7 @@ def build_policy(cfg: DownstreamConfig, contract: Contract) -> tuple[PolicyModel
         use_images=mc.uses_images,
         init_seed=cfg.run.seed,  # every baseline's trainable parts start from the same weights
         goal_normalization="unit" if cfg.data.goal == "reference" else "none",
+        modes=mc.modes,
     )
     model = PolicyModel(pcfg, contract.input)  # imagenet weights load here, from the local file
     # The saved config must rebuild the model without the weights file (the checkpoint holds the weights).
@@ -266,15 +267,18 @@ def training_step(
     goal = batch["goal"].to(device)
     target = batch["actions"].to(device)  # (B, τF, 2) normalized
     if not model.use_images:
-        pred = model.decode(goal.new_zeros((len(goal), tau_p, 0)), goal)
+        emb = goal.new_zeros((len(goal), tau_p, 0))
     elif embeddings is not None:
         past = batch["center"][:, None] + torch.arange(-tau_p + 1, 1)[None, :]  # (B, τP) global frame indices
-        pred = model.decode(embeddings[past].to(device), goal)  # (B, τP, E) -> (B, τF, 2)
+        emb = embeddings[past].to(device)  # (B, τP, E)
     else:
         frames = batch["frames"][:, -tau_p:].to(device)  # (B, τP, H, W, 3) uint8
         x = frames.permute(0, 1, 4, 2, 3).float() / 255.0  # (B, τP, 3, H, W) in [0, 1]
-        pred = model.forward_float(x, goal)
-    loss = nn.functional.mse_loss(pred, target)
+        emb = model.frame_encoder(x.flatten(0, 1)).view(x.shape[0], x.shape[1], -1)  # as forward_float: (B, τP, E)
+    if model.cfg.modes == 1:
+        loss = nn.functional.mse_loss(model.decode(emb, goal), target)  # (B, τF, 2) vs (B, τF, 2)
+    else:
+        loss = multimodal_loss(*model.decode_modes(emb, goal), target)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     if grad_clip > 0:
