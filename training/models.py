@@ -304,6 +304,10 @@ class PolicyConfig:
     # an obstacle sometimes on the left and sometimes on the right into a path straight through it.
     modes: int = 1
 
+    def __post_init__(self) -> None:
+        if self.modes < 1:
+            raise ValueError(f"modes must be >= 1, got {self.modes}")
+
     def to_json(self) -> dict[str, Any]:
         """Plain dict."""
         return asdict(self)
@@ -343,8 +347,6 @@ class PolicyModel(nn.Module):
             seeded(s, 3, lambda: kaiming_transformer(self.history.transformer))
         goal_in = 2 if cfg.goal_normalization == "unit" else 3
         self.goal_mlp = seeded(s, 4, lambda: mlp([goal_in, cfg.goal_dim, cfg.goal_dim], final_act=True))
-        if cfg.modes < 1:
-            raise ValueError(f"modes must be >= 1, got {cfg.modes}")
         # K > 1: K trajectories (K * τF * 2) then K scores
         n_out = cfg.horizon * 2 if cfg.modes == 1 else cfg.modes * (cfg.horizon * 2 + 1)
         head = seeded(s, 5, lambda: mlp([d + cfg.goal_dim, cfg.head_hidden, cfg.head_hidden, n_out]))
@@ -395,11 +397,14 @@ class PolicyModel(nn.Module):
 
     def forward_float(self, frames: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """Training path: (B, τP, 3, H, W) float in [0, 1] (augmented) + goal -> (B, τF, 2)."""
+        return self.decode(self.embed_float(frames), goal)
+
+    def embed_float(self, frames: torch.Tensor) -> torch.Tensor:
+        """Training path: (B, τP, 3, H, W) float in [0, 1] -> (B, τP, d) frame embeddings ((B, τP, 0) without images)."""
         b, t = frames.shape[:2]
         if not self.use_images:
-            return self.decode(frames.new_zeros((b, t, 0)), goal)
-        emb = self.frame_encoder(frames.flatten(0, 1)).view(b, t, -1)  # (B*τP, 3, H, W) -> (B, τP, d)
-        return self.decode(emb, goal)
+            return frames.new_zeros((b, t, 0))
+        return self.frame_encoder(frames.flatten(0, 1)).view(b, t, -1)  # (B*τP, 3, H, W) -> (B, τP, d)
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -23,7 +23,7 @@ def policy_config_from_dict(d: dict[str, Any]) -> PolicyConfig:
     enc = EncoderConfig(**d.pop("encoder", {}))
     try:
         return PolicyConfig(encoder=enc, **d)
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:
         raise UserError(f"policy config: {exc}") from None
 
 

@@ -419,3 +419,12 @@ def test_modes_below_one_exit_2_naming_the_key(data_dir: Path, tmp_path: Path, c
     rc = train_cli(["downstream", f"data.root={data_dir}", f"run.runs_dir={tmp_path}", *TINY, "model.modes=0"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "model.modes" in err and len(err.splitlines()) == 1, err
+
+
+def test_a_checkpoint_config_with_modes_below_one_is_a_user_error() -> None:
+    from training.errors import UserError
+    from training.policy_checkpoint import policy_config_from_dict
+
+    assert policy_config_from_dict({"modes": 2}).modes == 2
+    with pytest.raises(UserError, match="modes must be >= 1"):
+        policy_config_from_dict({"modes": 0})

@@ -158,3 +158,8 @@ def test_default_model_worlds_flag_rebuilds_from_the_world_and_is_recorded(tmp_p
     assert train_cli(["default-model", "--out", str(tmp_path / "x"), "--quick", "--no-export", "--worlds", "2"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--worlds" in err and len(err.splitlines()) == 1, err
+    # As a user runs it: the quick build on 5 worlds instead of its 4, and the policy trains on them.
+    assert train_cli(["default-model", "--out", str(tmp_path / "q"), "--quick", "--no-export", "--worlds", "5"]) == 0
+    manifest = json.loads((tmp_path / "q.work" / "data" / "manifest.json").read_text())
+    assert len(manifest["trajectories"]) == 5
+    assert (tmp_path / "q.work" / "runs" / "policy" / "checkpoints" / "policy.safetensors").is_file()

@@ -274,7 +274,7 @@ def training_step(
     else:
         frames = batch["frames"][:, -tau_p:].to(device)  # (B, τP, H, W, 3) uint8
         x = frames.permute(0, 1, 4, 2, 3).float() / 255.0  # (B, τP, 3, H, W) in [0, 1]
-        emb = model.frame_encoder(x.flatten(0, 1)).view(x.shape[0], x.shape[1], -1)  # as forward_float: (B, τP, E)
+        emb = model.embed_float(x)  # (B, τP, E)
     if model.cfg.modes == 1:
         loss = nn.functional.mse_loss(model.decode(emb, goal), target)  # (B, τF, 2) vs (B, τF, 2)
     else:
