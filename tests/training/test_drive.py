@@ -105,6 +105,11 @@ def test_goal_reached_then_wall_collision_then_timeout() -> None:
     assert log.goals[2].outcome == TIMEOUT
     m = world_metrics(log, None)
     assert m["success"] == pytest.approx(1 / 3) and m["collision_goals"] > 0 and m["collisions_per_100m"] > 0
+    # The third goal starts against the wall and spends all its ticks pressed there: a stall. The second
+    # drove most of its time and touched the wall for its last seconds only: a failure, not a stall.
+    third = log.goals[2]
+    assert third.contact_ticks == pytest.approx(third.seconds * 4, abs=1) and second.contact_ticks < second.seconds * 2
+    assert m["stalled_goals"] == pytest.approx(1 / 3)
 
 
 def test_stop_on_collision_and_censoring() -> None:

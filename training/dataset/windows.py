@@ -182,6 +182,8 @@ class WindowIndex:
         self.action_spec = action_spec
         self.cache = cache if cache is not None else FrameCache(ds)
         total_frames = self.cache.frames.shape[0]
+        # Per-frame arrays (total_frames, ...) a trainer attaches; batch() gathers them at the history frames.
+        self.frame_extras: dict[str, np.ndarray] = {}
         self.pose = np.zeros((total_frames, 3), np.float64)
         self.actions = np.zeros((total_frames, 2), np.float32)  # normalized
         self.raw_actions = np.zeros((total_frames, 2), np.float32)  # physical
@@ -309,7 +311,8 @@ class WindowIndex:
         Returns ``frames`` (B, τP, H, W, 3) uint8, ``goal_image`` (B, H, W, 3) uint8, ``actions``
         (B, τF, 2) float32 normalized, ``goal`` (B, 2) float32 (distance m, bearing rad), ``goal_param``
         (B,) float32 (the goal's L in m, or h in steps; its definition is ``self.goal_definition``),
-        ``center`` (B,) int64 global frame index of t. ``images=False`` leaves out the two image arrays (for
+        ``center`` (B,) int64 global frame index of t, and each of :attr:`frame_extras` at the history frames
+        (B, τP, ...). ``images=False`` leaves out the two image arrays (for
         training on precomputed frame embeddings, where copying pixels would be the main cost).
         """
         cfg = self.cfg
@@ -321,6 +324,8 @@ class WindowIndex:
         if images:
             out["frames"] = np.asarray(self.cache.frames[past])
             out["goal_image"] = np.asarray(self.cache.frames[c + cfg.n_future])
+        for key, per_frame in self.frame_extras.items():
+            out[key] = per_frame[past]  # (B, τP, ...)
         return out
 
     def summary(self) -> str:

@@ -50,7 +50,8 @@ from training.dataset.format import Dataset
 from training.dataset.windows import FrameCache, WindowIndex
 from training.downstream.config import DownstreamConfig
 from training.errors import UserError
-from training.evaluation.resim import ray_cast, replay
+from training.evaluation.resim import replay
+from training.world.rays import ray_cast
 
 log = logging.getLogger(__name__)
 

@@ -36,7 +36,8 @@ import torch
 from training.dataset.format import Dataset
 from training.dataset.windows import FrameCache, WindowConfig, WindowIndex
 from training.errors import UserError
-from training.evaluation.resim import ray_cast, replay
+from training.evaluation.resim import replay
+from training.world.rays import ray_cast
 
 log = logging.getLogger(__name__)
 

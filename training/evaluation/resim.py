@@ -9,7 +9,7 @@ replays the world: :func:`replay` rebuilds world ``meta.world_seed`` with the de
 else the world code has changed since the dataset was made and the replay refuses (a clear error, never
 silently wrong privileged state).
 
-:func:`ray_cast` sphere-traces rays on the static signed-distance map (walls, mapped and unmapped obstacles).
+Depth rays on the static map are :func:`training.world.rays.ray_cast`.
 """
 
 from __future__ import annotations
@@ -22,21 +22,6 @@ import numpy as np
 from training.errors import DatasetError
 
 POSE_ATOL = 1e-6  # m / rad: replayed vs stored ground-truth pose
-
-
-def ray_cast(sdf: Any, origin: np.ndarray, bearings: np.ndarray, max_range: float) -> np.ndarray:
-    """Sphere-trace rays (world-frame bearings) on ``sdf`` from ``origin`` -> (R,) hit distance, ``max_range`` where none."""
-    dirs = np.stack([np.cos(bearings), np.sin(bearings)], axis=-1)  # (R, 2)
-    t = np.zeros(len(bearings))
-    hit = np.zeros(len(bearings), bool)
-    for _ in range(64):
-        d = sdf(origin[None] + t[:, None] * dirs)
-        hit |= d < 0.02
-        # a ray that has hit stays where it is while the others (grazing ones converge slowly) go on
-        t = np.where(hit, t, np.minimum(t + np.maximum(d, 0.01), max_range))
-        if np.all(hit | (t >= max_range)):
-            break
-    return np.minimum(t, max_range)
 
 
 def replay(world_seed: int, length: int, gt: np.ndarray | None) -> Iterator[Any]:

@@ -33,6 +33,7 @@ import torch.nn.functional as F
 
 from export.contract import ActionSpec, denormalize_actions, normalize_actions, wrap_angle
 from training.pretext.config import AugmentConfig
+from training.pretext.ranges import range_targets
 
 Batch = dict[str, torch.Tensor]
 _LUMA = (0.299, 0.587, 0.114)  # ITU-R 601, as torchvision's rgb_to_grayscale
@@ -153,7 +154,13 @@ class Augmenter:
         p = self.draw(total, t, seed).rows(rows)
         # The trajectory side of the flip, on the CPU with the contract's action maps.
         batch = mirror_sample(batch, p.flip, self.spec, images=False)
+        dense = batch.pop("ranges", None)
         out = to_device_inputs(batch, self.device)
+        if dense is not None:  # the range columns this sample's crop and flip show (training.pretext.ranges)
+            crop = p.crop[:, :t] if self.cfg.crop else torch.tensor([1.0, 0.5, 0.5]).expand(b, t, 3)  # (B, τP, 3)
+            side = crop[..., 0].sqrt()  # as _geometry places the crop
+            centre = (crop[..., 1] * 2 - 1) * (1 - side)
+            out["ranges"] = range_targets(dense.float(), side, centre, p.flip).to(self.device)
         h, w = out["frames"].shape[-2:]
         images = torch.cat([out["frames"], out["goal_image"][:, None]], dim=1)  # (B, τP+1, 3, H, W)
         images = images.flatten(0, 1)  # (B*(τP+1), 3, H, W)
@@ -230,6 +237,8 @@ def to_device_inputs(batch: Batch, device: torch.device) -> Batch:
     """Un-augmented path: move to ``device``; uint8 pictures -> float (…, 3, H, W) in [0, 1]."""
     out = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
     out["frames"] = to_float_images(out["frames"])  # (B, τP, 3, H, W)
+    if "ranges" in out:  # dense profiles -> the predicted columns of the whole frame
+        out["ranges"] = range_targets(out["ranges"].float())  # (B, τP, K)
     if "goal_image" in out:
         out["goal_image"] = to_float_images(out["goal_image"])  # (B, 3, H, W)
     return out

@@ -94,8 +94,13 @@ class LossConfig:
     cov: float = 1.0  # μ3 covariance
     gamma: float = 1.0  # target standard deviation of every embedding dimension
     eps: float = 1e-4  # inside the sqrt of the variance term
+    # Weight of the auxiliary range term (training.pretext.ranges): each history frame's embedding predicts how
+    # far the static scene is along 16 image columns (built-in-world data only). 0 = the paper's objective.
+    range_weight: float = 0.0
 
     def __post_init__(self) -> None:
+        if not self.range_weight >= 0.0:
+            raise ConfigError(f"loss.range_weight must be >= 0, got {self.range_weight}")
         if not 0.0 <= self.lam <= 1.0:
             raise ConfigError(f"loss.lam must be in [0, 1], got {self.lam}")
         if self.objective not in OBJECTIVES:

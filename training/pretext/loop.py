@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader, Sampler
 
@@ -65,6 +66,7 @@ from training.pretext.distributed import (
 )
 from training.pretext.loss import embedding_stats, vanp_loss
 from training.pretext.model import PretextModel
+from training.pretext.ranges import TARGET_COLUMNS, frame_ranges
 from training.train_state import load_optimizer, optimizer_tensors, restore_rng, rng_tensors
 
 log = logging.getLogger(__name__)
@@ -189,7 +191,12 @@ class PretextRun:
 def _window_index(ds: Dataset, split: str, cfg: PretextConfig, contract: Contract) -> WindowIndex:
     n, f = cfg.data.n_past, cfg.data.n_future
     wcfg = WindowConfig(n_past=n, n_future=f, goal_horizon=(f, f), curate=cfg.data.curate)
-    return WindowIndex(ds, split, wcfg, contract.actions)
+    index = WindowIndex(ds, split, wcfg, contract.actions)
+    if cfg.loss.range_weight > 0:  # the auxiliary term's targets, per frame of this split (training.pretext.ranges)
+        spec = contract.input
+        index.frame_extras["ranges"] = frame_ranges(ds, index.cache.offsets, index.cache.frames.shape[0],
+                                                    ds.split_ids(split), spec.height, spec.width)
+    return index
 
 
 def build_run(cfg: PretextConfig, dist: DistInfo | None = None) -> PretextRun:
@@ -243,7 +250,8 @@ def build_run(cfg: PretextConfig, dist: DistInfo | None = None) -> PretextRun:
 
     torch.manual_seed(mix_seed(cfg.run.seed, 0, 1))  # initialization is identical on every rank
     use_goal, use_action = cfg.loss.lam > 0, cfg.loss.lam < 1
-    core = PretextModel(cfg.model, contract.input, contract.actions.horizon, use_goal, use_action).to(device)
+    core = PretextModel(cfg.model, contract.input, contract.actions.horizon, use_goal, use_action,
+                        range_columns=TARGET_COLUMNS if cfg.loss.range_weight > 0 else 0).to(device)
     model: nn.Module = core
     if dist.enabled:
         convert_sync_batchnorm(core)
@@ -294,6 +302,10 @@ def _loss_of(run: PretextRun, x: dict[str, torch.Tensor]) -> dict[str, torch.Ten
     z_g = gather_with_grad(emb["goal"].float()) if "goal" in emb else None
     z_a = gather_with_grad(emb["action"].float()) if "action" in emb else None
     terms = vanp_loss(z_i, z_g, z_a, run.cfg.loss)
+    if "ranges" in emb:  # the auxiliary range term; its targets were read at the columns each frame shows
+        mse = F.mse_loss(emb["ranges"].float(), x["ranges"])
+        terms["range/mse"] = mse.detach()
+        terms["loss"] = terms["loss"] + run.cfg.loss.range_weight * mse
     terms["repr_std/image"] = gather_with_grad(emb["repr_image"].detach().float()).std(dim=0).mean()
     # p_φ's frame embeddings (every history frame of the batch) and the history output Z^i: per-dimension
     # std and effective rank, the collapse monitors the downstream encoder actually inherits.
@@ -336,7 +348,11 @@ def train_step(run: PretextRun, batch: dict[str, torch.Tensor], step: int) -> di
 
 @torch.no_grad()
 def evaluate(run: PretextRun) -> dict[str, float]:
-    """Mean VANP loss terms on the validation split (eval mode, no augmentation, fixed batches)."""
+    """Mean VANP loss terms on the validation split (eval mode, no augmentation, fixed batches).
+
+    With the range term also ``val/range/r2``: 1 − its MSE / the MSE of predicting each column's mean range
+    over the same validation frames (0 = no better than the mean, 1 = exact).
+    """
     if run.val_index is None:
         return {}
     run.model.eval()
@@ -344,6 +360,7 @@ def evaluate(run: PretextRun) -> dict[str, float]:
     gb = min(run.cfg.optim.batch_size, n - n % run.dist.world_size)
     b = gb // run.dist.world_size
     totals: dict[str, float] = {}
+    targets: list[torch.Tensor] = []
     count = 0
     ds = WindowBatches(run.val_index, seed=run.cfg.run.seed)
     for i in range(n // gb):
@@ -352,8 +369,14 @@ def evaluate(run: PretextRun) -> dict[str, float]:
         terms = _loss_of(run, x)
         for k, v in terms.items():
             totals[k] = totals.get(k, 0.0) + float(v)
+        if "ranges" in x:
+            targets.append(x["ranges"].flatten(0, 1))  # (B·τP, K)
         count += 1
-    return {f"val/{k}": v / count for k, v in totals.items()}
+    out = {f"val/{k}": v / count for k, v in totals.items()}
+    if targets:
+        spread = float(torch.cat(targets).var(dim=0, unbiased=False).mean())
+        out["val/range/r2"] = 1.0 - out["val/range/mse"] / spread if spread > 0 else math.nan
+    return out
 
 
 # --------------------------------------------------------------------------------------------

@@ -71,7 +71,8 @@ class PretextModel(nn.Module):
     """VANP's vision-action model; ``use_goal``/``use_action`` follow λ (a weight-0 branch is not built)."""
 
     def __init__(
-        self, cfg: PretextModelConfig, spec: InputSpec, horizon: int, use_goal: bool, use_action: bool
+        self, cfg: PretextModelConfig, spec: InputSpec, horizon: int, use_goal: bool, use_action: bool,
+        range_columns: int = 0,
     ) -> None:
         super().__init__()
         if not (use_goal or use_action):
@@ -95,6 +96,9 @@ class PretextModel(nn.Module):
         else:
             self.proj_goal = projector(d, cfg.projector, cfg.projector_bn) if use_goal else None
             self.proj_action = projector(d, cfg.projector, cfg.projector_bn) if use_action else None
+        # The auxiliary range head (loss.range_weight > 0): a linear read-out of every frame embedding, so the
+        # range profile must be in the embedding the policy inherits. Not part of the exported encoder.
+        self.range_head = nn.Linear(d, range_columns) if range_columns > 0 else None
 
     def _project(self, head: nn.Module | None, z: torch.Tensor) -> torch.Tensor:
         return (head if head is not None else self.proj_image)(z)
@@ -106,7 +110,8 @@ class PretextModel(nn.Module):
 
         Returns ``image`` Z'^i, ``goal`` Z'^g, ``action`` Z'^a (projected, (B, P); a branch switched off by λ
         is absent), ``repr_image`` Z^i (B, d), the un-projected representation, and ``frame_tokens`` (B, τP, d),
-        p_φ's per-frame embeddings (detached), both for collapse monitoring.
+        p_φ's per-frame embeddings (detached), both for collapse monitoring; with a range head, ``ranges``
+        (B, τP, K), each frame's predicted range profile.
         A plain dict so DDP can find the output tensors.
         """
         b, t = frames.shape[:2]
@@ -126,6 +131,8 @@ class PretextModel(nn.Module):
         else:
             z_i = self.history(frame_tokens)  # (B, d)
         out = {"image": self.proj_image(z_i), "repr_image": z_i, "frame_tokens": frame_tokens.detach()}
+        if self.range_head is not None:
+            out["ranges"] = self.range_head(frame_tokens)  # (B, τP, K) range profile per history frame
         if self.use_goal:
             assert goal_token is not None
             out["goal"] = self._project(self.proj_goal, goal_token)

@@ -4,6 +4,9 @@ Per world (one run):
 
 - ``success``: reached / scored goals (scored: reached, timed out, failed; censored goals are not scored);
 - ``collision_goals``: share of scored goals during which the robot touched anything (a blocked substep);
+- ``stalled_goals``: share of scored goals that failed with the robot in contact for at least
+  :data:`STALL_SHARE` of their ticks — pressed against something until the goal ran out, the way a policy
+  that does not see what it is pushing against fails;
 - ``collisions_per_100m``: contact events (runs of consecutive contact ticks) per 100 m driven;
 - ``min_ped_clearance_m``: the smallest gap between the robot's and any pedestrian's disc (negative: overlap);
 - ``time_vs_expert`` / ``path_vs_expert``: mean ratio to the expert's time / path length on the *same*
@@ -26,11 +29,13 @@ import numpy as np
 
 from training.evaluation.drive.goals import CENSORED, REACHED
 from training.evaluation.drive.harness import RunLog
+from training.world.robot import LOG_HZ
 
 METRICS: tuple[tuple[str, str, str], ...] = (
     # key, column title, format
     ("success", "success / goal", "pct"),
     ("collision_goals", "goals with a collision", "pct"),
+    ("stalled_goals", "failed pressed against something", "pct"),
     ("collisions_per_100m", "collisions / 100 m", "num"),
     ("min_ped_clearance_m", "min ped. clearance (m)", "num"),
     ("time_vs_expert", "time × expert", "num"),
@@ -39,6 +44,9 @@ METRICS: tuple[tuple[str, str, str], ...] = (
     ("stale_stops", "stale stops", "num"),
 )
 
+
+#: A failed goal whose ticks were in contact at least this often counts as stalled.
+STALL_SHARE = 0.5
 
 #: Ranges the CIs are clipped to (shares: [0, 1]; counts and ratios: >= 0); clearance can be negative (overlap).
 BOUNDS: dict[str, tuple[float, float] | None] = {"min_ped_clearance_m": None}
@@ -56,6 +64,7 @@ def world_metrics(log: RunLog, expert: RunLog | None) -> dict[str, Any]:
         "reached": sum(g.outcome == REACHED for g in scored),
         "success": (sum(g.outcome == REACHED for g in scored) / n) if n else math.nan,
         "collision_goals": (sum(g.contact_ticks > 0 for g in scored) / n) if n else math.nan,
+        "stalled_goals": (sum(_stalled(g) for g in scored) / n) if n else math.nan,
         "collisions": events,
         "distance_m": round(distance, 3),
         "collisions_per_100m": 100.0 * events / distance if distance > 1.0 else math.nan,
@@ -83,6 +92,11 @@ def world_metrics(log: RunLog, expert: RunLog | None) -> dict[str, Any]:
     elif expert is not None:
         out["time_vs_expert"] = out["path_vs_expert"] = 1.0
     return out
+
+
+def _stalled(goal: Any) -> bool:
+    ticks = (goal.seconds or 0.0) * LOG_HZ
+    return goal.outcome != REACHED and ticks > 0 and goal.contact_ticks >= STALL_SHARE * ticks
 
 
 def mean_ci(values: Sequence[float], level: float = 0.95, bounds: tuple[float, float] | None = None) -> dict[str, float | int]:
