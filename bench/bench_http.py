@@ -13,7 +13,7 @@ an in-process onnxruntime session with the same thread settings:
    own overhead, as load generators such as wrk or perf_analyzer measure it) and ``httpx`` with
    ``json=body`` (the project's robot-side client, its JSON encoding included);
 2. concurrency 16: bursts of requests against three servers, interleaved burst by burst: the default
-   (max batch 8 with warm-up autotuning, 2 ms wait), batching forced to 8 (autotune off), and no
+   (the service's settings: max batch 8 with warm-up autotuning, 1 ms wait), batching forced to 8 (autotune off), and no
    batching (max batch 1); throughput, p50/p99, and the worst ``/healthz`` latency during the bursts
    (the event loop must never block);
 3. RSS (VmRSS / VmHWM) of every server process;
@@ -246,9 +246,9 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
     env = {"VANP_INTRA_OP_THREADS": str(THREADS), "VANP_LOG_LEVEL": "warning"}
     logs = Path(tempfile.mkdtemp(prefix=f"bench-http-{name.split()[0]}-"))
     servers = {
-        "auto": start_server(artifact, logs / "auto.log", env={**env, "VANP_MAX_BATCH": "8", "VANP_MAX_WAIT_MS": "2"}),
-        "forced": start_server(artifact, logs / "forced.log", env={**env, "VANP_MAX_BATCH": "8", "VANP_MAX_WAIT_MS": "2",
-                                                                   "VANP_BATCH_AUTOTUNE": "false"}),
+        # The service's own batching defaults (service.settings: max batch 8, autotuned, 1 ms wait), not a copy of them.
+        "auto": start_server(artifact, logs / "auto.log", env=env),
+        "forced": start_server(artifact, logs / "forced.log", env={**env, "VANP_BATCH_AUTOTUNE": "false"}),
         "single": start_server(artifact, logs / "single.log", env={**env, "VANP_MAX_BATCH": "1", "VANP_MAX_WAIT_MS": "0"}),
     }
     batched = servers["auto"]
