@@ -395,10 +395,6 @@ class PolicyModel(nn.Module):
         emb = self.encode(frames_uint8.reshape(b * t, *frames_uint8.shape[2:]))  # (B*τP, d)
         return self.decode(emb.view(b, t, -1), goal)  # (B, τP, d) -> (B, τF, 2)
 
-    def forward_float(self, frames: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """Training path: (B, τP, 3, H, W) float in [0, 1] (augmented) + goal -> (B, τF, 2)."""
-        return self.decode(self.embed_float(frames), goal)
-
     def embed_float(self, frames: torch.Tensor) -> torch.Tensor:
         """Training path: (B, τP, 3, H, W) float in [0, 1] -> (B, τP, d) frame embeddings ((B, τP, 0) without images)."""
         b, t = frames.shape[:2]

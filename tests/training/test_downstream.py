@@ -146,7 +146,7 @@ def test_gradients_reach_every_trainable_part(data_dir: Path, tmp_path: Path, ov
     set_train_mode(model, frozen_parts(model, cfg))
     goal, target = batch["goal"], batch["actions"]
     frames = batch["frames"][:, -cfg.model.tau_p :].permute(0, 1, 4, 2, 3).float() / 255.0  # (B, τP, 3, H, W)
-    loss = torch.nn.functional.mse_loss(model.forward_float(frames, goal), target)
+    loss = torch.nn.functional.mse_loss(model.decode(model.embed_float(frames), goal), target)
     loss.backward()
     names = [n for n, _ in model.named_parameters()]
     assert any(n.startswith("goal_mlp.") for n in names) and any(n.startswith("head.") for n in names)

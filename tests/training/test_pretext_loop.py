@@ -211,6 +211,8 @@ def test_ddp_two_gloo_processes_match_one_process(dataset: Path, tmp_path: Path)
         (["--resume"], "nothing to resume"),
         (["optim.batch_size=4096"], "fewer than optim.batch_size"),
         (["data.root=/nonexistent/ds"], "does not exist"),
+        (["loss.range_weight=-1"], "loss.range_weight must be >= 0"),
+        (["loss.range_weight=1"], "needs built-in-world data"),  # synthetic data: no world seed, no ground truth
     ],
 )
 def test_cli_bad_input_exits_2_with_one_line(dataset: Path, tmp_path: Path, capsys, args, needle) -> None:

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from tests.synthetic import make_dataset
-from training.config import load_config
+from export.contract import ActionSpec
+from training import cli
 from training.dataset.format import Dataset
 from training.dataset.windows import FrameCache
 from training.errors import DatasetError
 from training.pretext.augment import Augmenter
-from training.pretext.config import AugmentConfig, PretextConfig
-from training.pretext.loop import build_run, load_encoder, train_pretext
+from training.pretext.config import AugmentConfig
+from training.pretext.loop import load_encoder
 from training.pretext.ranges import DENSE_COLUMNS, MAX_RANGE, TARGET_COLUMNS, frame_ranges, range_targets
 from training.world.rays import column_bearings, frame_half_tan, ray_cast
 from training.world.scene import StaticMap
@@ -71,15 +71,11 @@ def test_range_targets_describe_the_pixels_the_augmenter_shows() -> None:
     frames = torch.from_numpy(np.repeat(img, t, axis=1).astype(np.uint8))  # (B, τP, H, W, 3)
     batch = {"frames": frames, "goal_image": frames[:, 0].clone(), "actions": torch.zeros(b, 8, 2),
              "goal": torch.ones(b, 2), "ranges": torch.from_numpy(dense)}
-    from export.contract import ActionSpec
-
     geo = AugmentConfig(jitter_p=0, grayscale_p=0, blur_p=0, solarize_p=0, flip_p=0.5, crop_scale=(0.3, 0.6))
     x = Augmenter(geo, ActionSpec(), torch.device("cpu"))(batch, seed=4)
     shown = x["frames"][:, :, 0].mean(dim=2)  # (B, τP, W): the paint each output column now shows
-    per_col = shown.view(b, t, TARGET_COLUMNS, -1) if w % TARGET_COLUMNS == 0 else None
-    edges = np.linspace(0, w, TARGET_COLUMNS + 1).round().astype(int)
-    if per_col is None:
-        per_col = torch.stack([shown[..., lo:hi].mean(-1) for lo, hi in zip(edges[:-1], edges[1:], strict=True)], -1)
+    edges = np.linspace(0, w, TARGET_COLUMNS + 1).round().astype(int)  # the 16 target columns' pixel slices
+    per_col = torch.stack([shown[..., lo:hi].mean(-1) for lo, hi in zip(edges[:-1], edges[1:], strict=True)], -1)
     torch.testing.assert_close(x["ranges"], per_col, atol=0.01, rtol=0)
     # and a target made without the sample's own crop and flip does not describe them
     assert (range_targets(batch["ranges"]) - per_col).abs().max() > 0.1
@@ -116,22 +112,15 @@ def test_frame_ranges_are_the_rebuilt_worlds_depths(world_dataset: Path) -> None
     assert refused >= 3, refused
 
 
-def test_range_term_needs_built_in_world_data(tmp_path: Path) -> None:
-    data = make_dataset(tmp_path / "ds", n_traj=4, length=30, seed=0)
-    cfg = load_config(PretextConfig, TINY, [f"data.root={data}", f"run.dir={tmp_path / 'run'}", "loss.range_weight=1"])
-    with pytest.raises(DatasetError, match="needs built-in-world data"):
-        build_run(cfg)
-
-
 def test_pretext_range_term_trains_is_logged_and_stays_out_of_the_encoder(world_dataset: Path, tmp_path: Path) -> None:
     """The range term trains on the world's own targets: its validation error falls from the untrained head's, and
     the run logs it with its R² against each column's mean over the same validation frames. (At this size the R²
     ends near 0: the tiny encoder learns the mean profile, not the held-out world's ranges; docs/drive.md.)"""
-    cfg = load_config(PretextConfig, TINY, [
-        f"data.root={world_dataset}", f"run.dir={tmp_path / 'run'}", "data.n_past=2", "data.n_future=20",
-        "model.encoder.pool=grid", "loss.range_weight=25", "optim.epochs=4", "optim.batch_size=16",
-        "run.max_steps=60"])  # fmt: skip
-    out = train_pretext(cfg)
+    argv = [f"data.root={world_dataset}", f"run.dir={tmp_path / 'run'}", "data.n_past=2", "data.n_future=20",
+            "model.encoder.pool=grid", "loss.range_weight=25", "optim.epochs=4", "optim.batch_size=16",
+            "run.max_steps=60"]
+    out = tmp_path / "run"
+    assert cli.train(["pretext", "--config", str(TINY), *argv]) == 0  # as a user runs it
     lines = [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]
     val = [m["val/range/mse"] for m in lines if "val/range/mse" in m]
     r2 = [m["val/range/r2"] for m in lines if "val/range/r2" in m]
