@@ -97,7 +97,10 @@ QUICK = Plan(
 # effect: such a key enters a stage's digest only when set to something else (a renamed key enters under
 # its old name, the config's RENAMED table read backwards), so the digest of a committed build.json keeps
 # its meaning across renames.
-_ADDED_KEYS = {"pretext": {"run.runs_dir": "runs", "loss.range_weight": 0.0}, "downstream": {"run.dir": None, "model.modes": 1}}
+_ADDED_KEYS = {
+    "pretext": {"run.runs_dir": "runs", "loss.range_weight": 0.0},
+    "downstream": {"run.dir": None, "model.modes": 1, "optim.step_halflife": None},
+}
 
 
 def stage_config(cfg: Any) -> dict[str, Any]:

@@ -320,13 +320,32 @@ WTA_EPSILON = 0.05
 MODE_SCORE_WEIGHT = 0.1
 
 
-def multimodal_loss(trajs: torch.Tensor, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def step_weighted_mse(pred: torch.Tensor, target: torch.Tensor, step_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, τF, 2) vs (B, τF, 2) -> mean squared error; ``step_weights`` (τF,) weighs each future step (mean 1)."""
+    if step_weights is None:
+        return nn.functional.mse_loss(pred, target)
+    return ((pred - target).pow(2) * step_weights[None, :, None]).mean()
+
+
+def halflife_weights(n_future: int, halflife: float | None) -> torch.Tensor | None:
+    """(τF,) weights 0.5 ** (t / halflife) scaled to mean 1, or None (uniform) for no half-life."""
+    if halflife is None:
+        return None
+    w = 0.5 ** (torch.arange(n_future, dtype=torch.float64) / float(halflife))
+    return (w * (n_future / w.sum())).float()
+
+
+def multimodal_loss(trajs: torch.Tensor, logits: torch.Tensor, target: torch.Tensor,
+                    step_weights: torch.Tensor | None = None) -> torch.Tensor:
     """(B, K, τF, 2) hypotheses + (B, K) scores vs (B, τF, 2) target -> relaxed winner-takes-all loss.
 
-    The hypothesis closest to the target (per-sample MSE) takes most of the regression gradient, and the
-    scores learn, by cross-entropy, which hypothesis that was.
+    The hypothesis closest to the target (per-sample MSE, each step weighted by ``step_weights`` when given)
+    takes most of the regression gradient, and the scores learn, by cross-entropy, which hypothesis that was.
     """
-    err = (trajs - target[:, None]).pow(2).mean(dim=(2, 3))  # (B, K)
+    sq = (trajs - target[:, None]).pow(2)  # (B, K, τF, 2)
+    if step_weights is not None:
+        sq = sq * step_weights[None, None, :, None]
+    err = sq.mean(dim=(2, 3))  # (B, K)
     best = err.detach().argmin(dim=1)  # (B,)
     reg = (1.0 - WTA_EPSILON) * err.gather(1, best[:, None]).mean() + WTA_EPSILON * err.mean()
     return reg + MODE_SCORE_WEIGHT * nn.functional.cross_entropy(logits, best)

@@ -292,6 +292,8 @@ def test_cli_trains_and_prints_the_checkpoint(data_dir: Path, tmp_path: Path, ca
         ("model.init=dino", "model.init"),
         ("model.kind=oracle", "model.kind"),
         ("optim.select=median", "optim.select"),
+        ("optim.step_halflife=0", "optim.step_halflife"),
+        ("optim.step_halflife=-2", "optim.step_halflife"),
     ],
 )
 def test_unknown_modes_exit_2_with_one_line(data_dir: Path, tmp_path: Path, capsys, override: str, needle: str) -> None:
@@ -428,3 +430,56 @@ def test_a_checkpoint_config_with_modes_below_one_is_a_user_error() -> None:
     assert policy_config_from_dict({"modes": 2}).modes == 2
     with pytest.raises(UserError, match="modes must be >= 1"):
         policy_config_from_dict({"modes": 0})
+
+
+# --------------------------------------------------------------------------------------------
+# Near steps weighted (optim.step_halflife)
+# --------------------------------------------------------------------------------------------
+
+
+def test_step_halflife_weighs_the_near_future_and_none_is_plain_mse() -> None:
+    """The same error on the first and on the last of 20 steps costs 2 ** (19 / h) times more on the first;
+    without a half-life the loss is ``F.mse_loss`` itself, bit for bit."""
+    import torch
+
+    from training.models import halflife_weights, multimodal_loss, step_weighted_mse
+
+    w = halflife_weights(20, 4.0)
+    assert w.shape == (20,) and float(w.mean()) == pytest.approx(1.0, abs=1e-6)
+    assert float(w[0] / w[4]) == pytest.approx(2.0) and halflife_weights(20, None) is None
+    target = torch.zeros(1, 20, 2)
+    first, last = target.clone(), target.clone()
+    first[0, 0, 0], last[0, 19, 0] = 1.0, 1.0
+    ratio = step_weighted_mse(first, target, w) / step_weighted_mse(last, target, w)
+    assert float(ratio) == pytest.approx(2.0 ** (19 / 4.0), rel=1e-5)
+    g = torch.Generator().manual_seed(0)
+    pred, tgt = torch.randn(4, 20, 2, generator=g), torch.randn(4, 20, 2, generator=g)
+    assert torch.equal(step_weighted_mse(pred, tgt, None), torch.nn.functional.mse_loss(pred, tgt))
+    # With several hypotheses, the weights decide which one is closest: A misses step 0 by 1, B misses step 19
+    # by 1.5. Unweighted, A is closer; with a half-life of 4 steps, B is (its error is on a step that barely counts).
+    a, b = target.clone(), target.clone()
+    a[0, 0, 0], b[0, 19, 0] = 1.0, 1.5
+    trajs, logits = torch.stack([a[0], b[0]])[None], torch.zeros(1, 2)
+    for weights, winner in ((None, 0), (w, 1)):
+        trajs_ = trajs.clone().requires_grad_(True)
+        multimodal_loss(trajs_, logits, target, weights).backward()
+        grads = trajs_.grad.abs().sum(dim=(2, 3))[0]  # (K,): the winner takes most of the gradient
+        assert int(grads.argmax()) == winner, (weights, grads)
+
+
+def test_the_halflife_reaches_training_and_its_absence_changes_nothing(data_dir: Path, tmp_path: Path, capsys) -> None:
+    """Same seed, same data: a run with a half-life ends with other weights; a run that sets it to null is the
+    plain run bit for bit."""
+    from safetensors.torch import load_file
+
+    def weights(name: str, *extra: str) -> dict[str, torch.Tensor]:
+        rc = train_cli(["downstream", f"data.root={data_dir}", f"run.runs_dir={tmp_path}", *TINY, "optim.epochs=1",
+                        "model.kind=goal-only", f"run.name={name}", *extra])
+        captured = capsys.readouterr()
+        assert rc == 0, captured.err
+        return load_file(captured.out.strip().splitlines()[-1])
+
+    plain, null, near = weights("plain"), weights("unset", "optim.step_halflife=null"), weights("near", "optim.step_halflife=3")
+    assert plain.keys() == near.keys() == null.keys()
+    assert all(torch.equal(plain[k], null[k]) for k in plain)
+    assert any(not torch.equal(plain[k], near[k]) for k in plain)

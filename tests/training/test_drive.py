@@ -32,7 +32,7 @@ from training.evaluation.drive.goals import (  # noqa: E402
     expert_reference,
 )  # fmt: skip
 from training.evaluation.drive.harness import DriveConfig, SlotSampler, drive, reference_log  # noqa: E402
-from training.evaluation.drive.metrics import mean_ci, world_metrics  # noqa: E402
+from training.evaluation.drive.metrics import aggregate, contact_table, mean_ci, world_metrics  # noqa: E402
 from training.world.env import World  # noqa: E402
 from training.world.robot import RobotLimits  # noqa: E402
 from training.world.scene import WorldConfig  # noqa: E402
@@ -110,6 +110,10 @@ def test_goal_reached_then_wall_collision_then_timeout() -> None:
     third = log.goals[2]
     assert third.contact_ticks == pytest.approx(third.seconds * 4, abs=1) and second.contact_ticks < second.seconds * 2
     assert m["stalled_goals"] == pytest.approx(1 / 3)
+    # What was touched: the wall, on every contact tick; the stall is counted for it.
+    assert second.contact_by == {"wall": second.contact_ticks} and third.contact_by == {"wall": third.contact_ticks}
+    assert m["stalled_by"] == {"wall": 1, "mapped": 0, "unmapped": 0, "pedestrian": 0}
+    assert m["contact_by"]["wall"] == first.contact_ticks + second.contact_ticks + third.contact_ticks
 
 
 def test_stop_on_collision_and_censoring() -> None:
@@ -419,8 +423,11 @@ def test_pursuit_hits_an_unmapped_obstacle_across_its_route_and_the_expert_does_
     assert first.outcome == REACHED and first.collisions == 0 and first.contact_ticks == 0
     log = drive(seed, PursuitDriver(), ref, DriveConfig(seconds=40.0, lookahead_m=1.5, world=EMPTY), scenario=scenario)
     assert log.goals[0].contact_ticks > 0 and log.goals[0].collisions >= 1
+    assert log.goals[0].contact_by == {"unmapped": log.goals[0].contact_ticks}  # the box the map lacks
     m = world_metrics(log, reference_log(ref, 40.0))
     assert m["collision_goals"] > 0
+    table = contact_table({"pursuit": aggregate([m])})
+    assert "| pursuit | " in table and "| 0 % | 0 % | 100 % | 0 % |" in table
     # Without the box both arrive cleanly: the contact is the unmapped obstacle's doing.
     clean = drive(seed, PursuitDriver(), expert_reference(seed, 40.0, EMPTY, first_goal=goal),
                   DriveConfig(seconds=40.0, lookahead_m=1.5, world=EMPTY))

@@ -155,6 +155,43 @@ def test_planner_ignores_pedestrians_and_unmapped_obstacles() -> None:
     assert float(world.layout.static.sdf(seeing).min()) > world.limits.radius
 
 
+
+def test_visible_point_pulls_a_corner_cutting_plan_point_back_to_a_clear_chord() -> None:
+    """A wall across the way: the route rounds its end, and the straight line to the point 6 m along it passes
+    within the robot's radius of the wall's end; the visible point is the farthest route point whose chord clears the wall by the robot's
+    radius + margin. With nothing in the way the two are the same point."""
+    from training.world.local_goal import RoutePlanner, route_planner
+    from training.world.scene import StaticMap
+
+    wall = np.array([[-0.5, 3.0, 2.5, 0.2, 1.0, 0.0]])  # x in [-3, 2], y in [2.8, 3.2]
+    smap = StaticMap(np.zeros((0, 4)), wall, 12.0)
+    planner = RoutePlanner(smap)
+    start, far = np.array([0.0, 0.0]), np.array([0.0, 6.0])
+    margin, lookahead = 0.1, 6.0
+    plan = planner.plan_point(start, far, lookahead)
+    seen = planner.visible_point(start, far, lookahead, margin)
+
+    def chord_clearance(p: np.ndarray) -> float:
+        t = np.linspace(0.0, 1.0, 401)[:, None]
+        return float(smap.sdf(start + t * (p - start)).min())
+
+    assert chord_clearance(plan) < planner.radius  # a robot on the plain point's chord grazes the wall's end
+    assert chord_clearance(seen) >= planner.radius + margin - 0.02  # (the check samples chords every 0.1 m)
+    # The visible point is a route sample short of the plain one, and one sample farther is not clear.
+    from training.world.local_goal import ROUTE_STEP_M, resample
+
+    line = planner.polyline(start, far)
+    arclengths = np.arange(lookahead, 0.0, -ROUTE_STEP_M)
+    k = int(np.argmin(np.hypot(*(resample(line, arclengths) - seen).T)))
+    assert np.allclose(resample(line, arclengths[k : k + 1])[0], seen)
+    assert 1.0 < arclengths[k] < lookahead - 0.5
+    farther = resample(line, arclengths[k : k + 1] + ROUTE_STEP_M)[0]
+    assert chord_clearance(farther) < planner.radius + margin
+    # Nothing in the way: the same point as plan_point.
+    empty = route_planner(StaticMap(np.zeros((0, 4)), np.zeros((0, 6)), 12.0))
+    assert np.allclose(empty.visible_point(start, far, 4.0, margin), empty.plan_point(start, far, 4.0))
+
+
 # ---- contract: the goal definition travels; version 1 reads as paper ---------------------------------
 
 

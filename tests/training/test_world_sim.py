@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from export.contract import integrate_unicycle, wrap_angle
-from training.world.env import World
+from training.world.env import CONTACT_KINDS, World
 from training.world.quality import expert_quality
 from training.world.run import run_world
 from training.world.scene import WorldConfig, generate_layout
@@ -119,10 +119,28 @@ def test_closed_loop_world_counts_and_blocks_collisions() -> None:
         hits += info.collisions
         assert world.layout.static.sdf(world.gt_pose[:2]) >= world.limits.radius - 1e-9  # never inside
         if hits:
-            assert info.collided_with in ("static", "pedestrian")
+            assert info.collided_with in CONTACT_KINDS
             break
     assert hits > 0 and world.collisions == hits
     assert world.t == pytest.approx(world.tick * 0.25)
+
+
+def test_contact_names_what_the_robot_touched() -> None:
+    """The wall, an obstacle on the planner's map, one only the camera sees, a pedestrian; and nothing."""
+    world = World(WorldConfig(n_cylinders=(0, 0), n_boxes=(0, 0), n_pedestrians=(1, 1), unmapped_per_route=(0, 0)))
+    world.reset(7)
+    lay, r = world.layout, world.limits.radius
+    world.crowd.pos[:] = [[-8.0, -8.0]]
+    mapped, unmapped = np.array([[3.0, 0.0, 0.5, 1.0]]), np.array([[-3.0, 0.0, 0.5, 1.0]])
+    from training.world.scene import StaticMap
+
+    lay.planner_map = StaticMap(mapped, lay.boxes, lay.config.arena_half)
+    lay.static = StaticMap(np.concatenate([mapped, unmapped]), lay.boxes, lay.config.arena_half)
+    where = {None: (0.0, 5.0), "wall": (lay.config.arena_half - r + 0.05, 5.0), "mapped": (3.0 - 0.5 - r + 0.05, 0.0),
+             "unmapped": (-3.0 + 0.5 + r - 0.05, 0.0), "pedestrian": (-8.0 + r, -8.0)}
+    for kind, xy in where.items():
+        world.robot.pose[:2] = xy
+        assert world.contact() == kind, (kind, xy)
 
 
 def _pressed(config: WorldConfig) -> World:

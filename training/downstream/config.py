@@ -130,9 +130,15 @@ class OptimConfig(base.OptimConfig):
     # Frozen p_φ gives the same embedding for a frame every epoch: compute each frame's embedding once and
     # train on those. Bit-for-bit the same model as running p_φ every step, far faster on CPU.
     cache_embeddings: bool = True
+    # None: every future step weighs the same in the MSE (the paper). A number h: step t (0-based) weighs
+    # 0.5 ** (t / h), the weights scaled to mean 1 — a robot executes only each answer's first steps before
+    # the next one replaces it, so the near future is what the closed loop feels.
+    step_halflife: float | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.step_halflife is not None and not self.step_halflife > 0:
+            raise ConfigError(f"optim.step_halflife must be > 0 (future steps) or null, got {self.step_halflife}")
         if self.epochs is not None and self.epochs < 1:
             raise ConfigError(f"optim.epochs must be >= 1 (or null for the paper's default), got {self.epochs}")
         if self.max_steps is not None and self.max_steps < 1:

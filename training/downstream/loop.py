@@ -53,7 +53,15 @@ from training.evaluation.score import (
     summarize,
     trajectory_metrics,
 )
-from training.models import EncoderConfig, PolicyConfig, PolicyModel, count_parameters, multimodal_loss
+from training.models import (
+    EncoderConfig,
+    PolicyConfig,
+    PolicyModel,
+    count_parameters,
+    halflife_weights,
+    multimodal_loss,
+    step_weighted_mse,
+)
 from training.policy_checkpoint import policy_contract, save_policy
 from training.pretext.checkpoint import load_encoder
 from training.train_state import load_optimizer, optimizer_tensors, restore_rng, rng_tensors
@@ -259,10 +267,12 @@ def training_step(
     grad_clip: float,
     embeddings: torch.Tensor | None = None,
     device: torch.device | str = "cpu",
+    step_weights: torch.Tensor | None = None,
 ) -> float:
     """One MSE step on a loader batch; frames are the last ``tau_p`` of the window.
 
     With ``embeddings`` (frozen p_φ) the batch's frames are looked up by global index instead of encoded.
+    ``step_weights`` (τF,): each future step's weight in the loss (``optim.step_halflife``; None: uniform).
     """
     goal = batch["goal"].to(device)
     target = batch["actions"].to(device)  # (B, τF, 2) normalized
@@ -276,9 +286,9 @@ def training_step(
         x = frames.permute(0, 1, 4, 2, 3).float() / 255.0  # (B, τP, 3, H, W) in [0, 1]
         emb = model.embed_float(x)  # (B, τP, E)
     if model.cfg.modes == 1:
-        loss = nn.functional.mse_loss(model.decode(emb, goal), target)  # (B, τF, 2) vs (B, τF, 2)
+        loss = step_weighted_mse(model.decode(emb, goal), target, step_weights)  # (B, τF, 2) vs (B, τF, 2)
     else:
-        loss = multimodal_loss(*model.decode_modes(emb, goal), target)
+        loss = multimodal_loss(*model.decode_modes(emb, goal), target, step_weights)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     if grad_clip > 0:
@@ -464,6 +474,7 @@ def train_downstream(cfg: DownstreamConfig) -> Path:
         per_epoch = len(loader)
         total = per_epoch * epochs if cfg.optim.max_steps is None else min(per_epoch * epochs, cfg.optim.max_steps)
         opt, sched = make_optimizer(model, cfg, total)
+        step_weights = halflife_weights(cfg.data.n_future, cfg.optim.step_halflife)
         pos = Position()
         if cfg.run.resume:
             pos, history, best = _restore_state(resume_path, cfg, model, opt, sched)
@@ -486,7 +497,7 @@ def train_downstream(cfg: DownstreamConfig) -> Path:
             losses = pos.epoch_losses
             light = embeddings is not None or not model.use_images
             for batch in epoch_batches(loader, train_idx, cfg.run.seed, light, pos.step_in_epoch):
-                loss = training_step(model, batch, tau_p, opt, cfg.optim.grad_clip, embeddings, device)
+                loss = training_step(model, batch, tau_p, opt, cfg.optim.grad_clip, embeddings, device, step_weights)
                 sched.step()
                 losses.append(loss)
                 step += 1

@@ -23,6 +23,10 @@ from training.world.scene import Layout, WorldConfig, generate_layout
 #: Streams added later go last, so the earlier ones (and a world without the later features) are unchanged.
 STREAMS = ("layout", "looks", "start", "odometry", "pedestrians", "expert", "episode", "roles")
 
+#: What a blocked move overlapped: the arena's wall, an obstacle on the planner's map, one that only the
+#: camera can see (``Layout.unmapped_*``), or a pedestrian. Tells a failure of vision from one of the map.
+CONTACT_KINDS = ("wall", "mapped", "unmapped", "pedestrian")
+
 
 @dataclass
 class SubstepLog:
@@ -41,7 +45,7 @@ class StepInfo:
 
     t: float  # s since reset, at the end of the tick
     collisions: int  # substeps whose move was blocked by an overlap
-    collided_with: str | None  # "static" or "pedestrian" (the first one), None when free
+    collided_with: str | None  # the first overlap's kind (one of CONTACT_KINDS), None when free
 
 
 class World:
@@ -107,7 +111,7 @@ class World:
             log.cmd.append(cmd)
             prev = self.robot.substep(cmd, dt)
             log.odom_vel.append(self.robot.odom_vel.copy())
-            hit = self._overlap()
+            hit = self.contact()
             if hit is not None:
                 self.robot.block(prev, keep_turn=self.config.blocked_turn)
                 hits += 1
@@ -117,11 +121,15 @@ class World:
         self.collisions += hits
         return StepInfo(t=self.t, collisions=hits, collided_with=first)
 
-    def _overlap(self) -> str | None:
+    def contact(self) -> str | None:
+        """What the robot's disc overlaps now (one of :data:`CONTACT_KINDS`; static surfaces first), or None."""
         xy = self.robot.pose[:2]
         r = self.limits.radius
-        if float(self.layout.static.sdf(xy)) < r:
-            return "static"
+        lay = self.layout
+        if float(lay.static.sdf(xy)) < r:
+            if lay.config.arena_half - float(np.max(np.abs(xy))) < r:
+                return "wall"
+            return "mapped" if float(lay.planner_map.sdf(xy)) < r else "unmapped"
         if self.crowd.n and float(np.min(np.linalg.norm(self.crowd.pos - xy, axis=1))) < r + PED_RADIUS:
             return "pedestrian"
         return None

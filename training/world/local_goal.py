@@ -11,7 +11,8 @@ knows, so a policy trained on this goal can be given the same goal at run time.
 - :func:`robot_polar` — any world-frame point as (distance m, bearing rad) in the robot frame of a
   pose, with the contract's :func:`export.contract.polar_goal`;
 - :class:`RoutePlanner` — the cached planner behind both, plus :meth:`RoutePlanner.route`, the
-  route resampled at fixed arclength (what the world logs per tick, so training can draw L).
+  route resampled at fixed arclength (what the world logs per tick, so training can draw L), and
+  :meth:`RoutePlanner.visible_point`, the plan point pulled back to a chord clear of the map.
 
 This module's function signatures are an interface for closed-loop evaluation; keep them stable.
 """
@@ -30,6 +31,7 @@ from training.world.robot import RobotLimits
 from training.world.scene import StaticMap
 
 ROUTE_STEP_M = 0.25  # arclength between logged route samples
+CHORD_STEP_M = 0.1  # at most this far between the checked points of a chord (visible_point)
 _FIELDS_CACHED = 16  # cost-to-go fields kept per map (one per far goal)
 
 _planners: weakref.WeakKeyDictionary[StaticMap, RoutePlanner] = weakref.WeakKeyDictionary()
@@ -97,6 +99,25 @@ class RoutePlanner:
     def plan_point(self, xy: np.ndarray, far_goal_xy: np.ndarray, lookahead_m: float) -> np.ndarray:
         """World-frame (x, y) ``lookahead_m`` along the route (the far goal when less remains)."""
         return resample(self.polyline(xy, far_goal_xy), np.array([float(lookahead_m)]))[0]
+
+    def visible_point(self, xy: np.ndarray, far_goal_xy: np.ndarray, lookahead_m: float, margin_m: float) -> np.ndarray:
+        """The plan point pulled back to a clear chord: world-frame (x, y) of the farthest route sample at most
+        ``lookahead_m`` along the route whose straight line from ``xy`` keeps the robot's radius + ``margin_m``
+        from every surface of the map (a robot already closer than that is held to its own clearance).
+
+        The route rounds mapped obstacles with a margin, but the straight line to a point metres along it can
+        cut their corners; a path follower aims at what it can reach in a straight line. No sample clear:
+        the first one, :data:`ROUTE_STEP_M` ahead.
+        """
+        start = np.asarray(xy, np.float64).reshape(2)
+        s = np.arange(float(lookahead_m), 0.0, -ROUTE_STEP_M)  # (K,) arclengths, farthest first
+        points = resample(self.polyline(start, far_goal_xy), s)  # (K, 2)
+        need = min(self.radius + float(margin_m), float(self.map.sdf(start)))
+        n = int(np.ceil(float(lookahead_m) / CHORD_STEP_M)) + 1
+        t = np.linspace(0.0, 1.0, n)[None, :, None]  # (1, n, 1)
+        chords = start + t * (points[:, None] - start)  # (K, n, 2): every candidate's chord, sampled
+        clear = self.map.sdf(chords).min(axis=1) >= need - 1e-9  # (K,)
+        return points[int(np.argmax(clear)) if clear.any() else len(s) - 1]
 
 
 def resample(line: np.ndarray, arclengths: np.ndarray) -> np.ndarray:

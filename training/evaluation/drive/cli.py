@@ -5,7 +5,8 @@ node over real Zenoh on loopback (``--via zenoh``, the default; started here unl
 running one), or through ``vanp-serve`` (``--via http``; ``--url``) or the service engine in this process
 (``--via inproc``). A policy checkpoint (``.safetensors``, e.g. the goal-only policy, which has no ONNX
 export) drives in-process with torch. The expert and goal-only pure pursuit are in the table by default.
-Writes ``drive.json`` and ``drive.md`` (means with 95 % CIs over worlds), ``<driver>/world<seed>.png``
+Writes ``drive.json`` and ``drive.md`` (means with 95 % CIs over worlds, then what each driver's contacts were
+with: the wall, a mapped or an unmapped obstacle, a pedestrian), ``<driver>/world<seed>.png``
 for the first ``--pictures`` worlds and ``<driver>/world<seed>.gif`` (camera + predicted path) for the
 first model run, to ``--out``; prints the table. World ``i`` is world seed ``S * 100000 + i``; the
 default ``--seed 9`` is held out from every dataset the repo builds (they use seed 0).
@@ -51,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(rounded to the 50 ms physics step)")  # fmt: skip
     parser.add_argument("--camera-hz", type=float, default=10.0, help="camera rate: 20, 10, 5 or 4 (default: 10)")
     parser.add_argument("--lookahead-m", type=float, default=4.0, help="local goal distance along the route (default: 4)")
+    parser.add_argument("--goal-chord-margin", type=float, metavar="M", help="pull every driver's local goal back "
+                        "along the route to the farthest point whose straight line from the robot keeps its radius + "
+                        "M metres from the map's surfaces (default: off, the plain point along the route)")
     parser.add_argument("--pursuit-lookahead-m", type=float, default=1.5, help="pure pursuit's lookahead (default: 1.5)")
     parser.add_argument("--baselines", default="expert,pursuit", help="comma list of expert,pursuit or 'none'")
     parser.add_argument("--timeout-factor", type=float, default=3.0, help="a goal fails after this x the expert's time")
@@ -71,6 +75,8 @@ def _check(args: argparse.Namespace) -> list[str]:
         raise UserError(f"--seed must be >= 0, got {args.seed}")
     if args.camera_hz not in (20.0, 10.0, 5.0, 4.0):
         raise UserError(f"--camera-hz must be 20, 10, 5 or 4 (a divisor of the 20 Hz physics), got {args.camera_hz:g}")
+    if args.goal_chord_margin is not None and args.goal_chord_margin < 0:
+        raise UserError(f"--goal-chord-margin must be >= 0 (metres), got {args.goal_chord_margin}")
     if args.latency_ms < 0 or args.lookahead_m <= 0 or args.pursuit_lookahead_m <= 0 or args.timeout_factor <= 0:
         raise UserError("--latency-ms >= 0 and --lookahead-m, --pursuit-lookahead-m, --timeout-factor > 0 are required")
     base = [] if args.baselines.strip() == "none" else [b.strip() for b in args.baselines.split(",") if b.strip()]
@@ -105,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
     from training.evaluation.drive.drivers import CheckpointDriver, PursuitDriver
     from training.evaluation.drive.goals import expert_reference
     from training.evaluation.drive.harness import DriveConfig, drive, reference_log
-    from training.evaluation.drive.metrics import aggregate, markdown_table, world_metrics
+    from training.evaluation.drive.metrics import aggregate, contact_table, markdown_table, world_metrics
     from training.evaluation.drive.pictures import camera_gif, topdown_png
     from training.world.env import World
     from training.world.synth import world_seed
@@ -120,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
     if args.blocked_turn:
         world = replace(world, blocked_turn=args.blocked_turn == "on")
     cfg = DriveConfig(seconds=seconds, camera_hz=args.camera_hz, latency_s=args.latency_ms / 1000.0,
-                      lookahead_m=args.lookahead_m, timeout_factor=args.timeout_factor,
+                      lookahead_m=args.lookahead_m, goal_chord_margin_m=args.goal_chord_margin,
+                      timeout_factor=args.timeout_factor,
                       stop_on_collision=args.stop_on_collision, world=world)
     seeds = [world_seed(args.seed, i) for i in range(args.worlds)]
     t0 = time.perf_counter()
@@ -190,7 +197,8 @@ def run(args: argparse.Namespace) -> int:
         "config": {"worlds": args.worlds, "seed": args.seed, "world_seeds": seeds, "world": args.world,
                    "blocked_turn": world.blocked_turn, "minutes": args.minutes,
                    "via": args.via, "latency_ms": args.latency_ms, "camera_hz": args.camera_hz,
-                   "lookahead_m": args.lookahead_m, "pursuit_lookahead_m": args.pursuit_lookahead_m,
+                   "lookahead_m": args.lookahead_m, "goal_chord_margin_m": args.goal_chord_margin,
+                   "pursuit_lookahead_m": args.pursuit_lookahead_m,
                    "timeout_factor": args.timeout_factor, "stop_on_collision": args.stop_on_collision,
                    "models": dict(zip(labels, args.model, strict=True))},
         "drivers": results,
@@ -198,15 +206,24 @@ def run(args: argparse.Namespace) -> int:
     }  # fmt: skip
     md = ("# Closed-loop driving (`vanp-eval drive`)\n\n"
           f"{args.worlds} held-out {args.world} worlds (seed {args.seed}) x {args.minutes:g} simulated min, via {args.via}, "
-          f"latency {args.latency_ms:g} ms, camera {args.camera_hz:g} Hz, local goal {args.lookahead_m:g} m ahead. "
-          "Mean [95 % CI] over worlds.\n\n"
+          f"latency {args.latency_ms:g} ms, camera {args.camera_hz:g} Hz, local goal {args.lookahead_m:g} m ahead"
+          + ("" if args.goal_chord_margin is None else f" (pulled back to a chord clear of the map by "
+             f"{args.goal_chord_margin:g} m)") + ". Mean [95 % CI] over worlds.\n\n"
           + markdown_table({k: v["aggregate"] for k, v in results.items()}, notes)
+          + _contact_section(contact_table({k: v["aggregate"] for k, v in results.items()}))
           + "\n" + "\n".join(f"- {k}: {v['wall_s']} s wall ({v['via']})" for k, v in results.items()) + "\n")  # fmt: skip
     atomic_write_json(out / "drive.json", _jsonable(summary, np))
     atomic_write_bytes(out / "drive.md", md.encode())
     print(md)
     print(f"wrote {out / 'drive.json'}, {out / 'drive.md'}")
     return 0
+
+
+def _contact_section(table: str) -> str:
+    if not table:
+        return ""
+    return ("\nWhat the drivers touched: each kind's share of the scored goals' contact ticks, summed over worlds (a stalled goal counts "
+            "for what it touched most):\n\n" + table)
 
 
 def _jsonable(obj: Any, np: Any) -> Any:

@@ -7,7 +7,10 @@
 - **Local goal**: what a robot's global planner hands the local policy at every slot — the point
   ``lookahead_m`` metres along a route to the far goal, planned on the static map only, in polar
   coordinates in the robot frame (the ``planner`` goal: ``training.world.local_goal``, which plans on
-  the planner's map — walls and mapped obstacles, no pedestrians, no unmapped obstacles).
+  the planner's map — walls and mapped obstacles, no pedestrians, no unmapped obstacles). With a chord
+  margin (``vanp-eval drive --goal-chord-margin``) the point is pulled back along the route to the farthest
+  one whose straight line from the robot clears the map's obstacles (the "line-of-sight carrot" of path
+  followers): a straight chord to a point 4 m along a bending route can cut a mapped obstacle's corner.
 """
 
 from __future__ import annotations
@@ -43,6 +46,12 @@ class GoalRecord:
     contact_ticks: int = 0  # ticks with at least one blocked substep
     collisions: int = 0  # contact events: runs of consecutive contact ticks
     min_ped_clearance: float = float("inf")  # m between the robot's and a pedestrian's discs
+    contact_by: dict[str, int] = field(default_factory=dict)  # contact ticks per kind (training.world.env.CONTACT_KINDS)
+
+    def add_contact(self, kind: str | None) -> None:
+        """Count one tick's contact (``kind``: what the tick's first blocked substep overlapped; None: no contact)."""
+        if kind is not None:
+            self.contact_by[kind] = self.contact_by.get(kind, 0) + 1
 
     @property
     def seconds(self) -> float | None:
@@ -57,6 +66,7 @@ class GoalRecord:
             "t_end": None if self.t_end is None else round(self.t_end, 3), "outcome": self.outcome,
             "path_m": round(self.path_m, 4), "contact_ticks": self.contact_ticks, "collisions": self.collisions,
             "min_ped_clearance": None if not np.isfinite(self.min_ped_clearance) else round(self.min_ped_clearance, 4),
+            "contact_by": dict(sorted(self.contact_by.items())),
         }  # fmt: skip
 
 
@@ -122,6 +132,7 @@ def expert_reference(seed: int, seconds: float, config: WorldConfig | None = Non
         rec.path_m += float(np.hypot(*(after[:2] - before[:2])))
         hit = info.collisions > 0
         rec.contact_ticks += int(hit)
+        rec.add_contact(info.collided_with)
         rec.collisions += int(hit and not in_contact)
         in_contact = hit
         c = ped_clearance(world)
@@ -140,11 +151,18 @@ def reached(xy: np.ndarray, goal: np.ndarray, tolerance: float = GOAL_TOLERANCE)
     return bool(np.hypot(*(np.asarray(goal) - np.asarray(xy)[:2])) < tolerance)
 
 
-def planner_local_goal(world: World, lookahead_m: float) -> LocalGoal:
-    """The local-goal function of one world: ``lookahead_m`` along the static-map route to the far goal."""
-    from training.world.local_goal import polar_plan_goal
+def planner_local_goal(world: World, lookahead_m: float, chord_margin_m: float | None = None) -> LocalGoal:
+    """The local-goal function of one world: ``lookahead_m`` along the static-map route to the far goal.
+
+    ``chord_margin_m``: pull the point back to the farthest route point whose chord from the robot keeps the
+    robot's radius plus this margin from the map's surfaces (:meth:`~training.world.local_goal.RoutePlanner.visible_point`).
+    """
+    from training.world.local_goal import polar_plan_goal, robot_polar, route_planner
 
     def local(pose: np.ndarray, far: np.ndarray) -> np.ndarray:
-        return polar_plan_goal(world, pose, far, lookahead_m)
+        if chord_margin_m is None:
+            return polar_plan_goal(world, pose, far, lookahead_m)
+        point = route_planner(world).visible_point(np.asarray(pose)[:2], far, lookahead_m, chord_margin_m)
+        return robot_polar(pose, point)
 
     return local

@@ -53,6 +53,7 @@ class DriveConfig:
     camera_hz: float = 10.0  # must divide the 20 Hz physics rate
     latency_s: float = 0.0  # answers execute this late (simulated time)
     lookahead_m: float = 4.0  # local goal: this far along the static-map route
+    goal_chord_margin_m: float | None = None  # set: the local goal is pulled back to a clear chord (goals.planner_local_goal)
     timeout_factor: float = 3.0  # a goal fails after this many times the expert's time for it
     stop_on_collision: bool = False  # True: the first contact fails the goal
     record_frames: bool = False  # keep slot frames + plans for the camera GIF
@@ -64,6 +65,8 @@ class DriveConfig:
             raise ValueError(f"camera_hz must divide the {PHYSICS_HZ:g} Hz physics rate (20, 10, 5, 4), got {self.camera_hz}")
         if self.seconds <= 0 or self.latency_s < 0 or self.lookahead_m <= 0 or self.timeout_factor <= 0:
             raise ValueError("seconds, lookahead_m and timeout_factor must be > 0 and latency_s >= 0")
+        if self.goal_chord_margin_m is not None and self.goal_chord_margin_m < 0:
+            raise ValueError(f"goal_chord_margin_m must be >= 0, got {self.goal_chord_margin_m}")
 
     @property
     def camera_period(self) -> int:
@@ -141,7 +144,7 @@ def drive(seed: int, driver: Driver, ref: Reference, cfg: DriveConfig, run_id: s
     world.reset(seed)
     if scenario is not None:
         scenario(world)
-    local_goal = planner_local_goal(world, cfg.lookahead_m)
+    local_goal = planner_local_goal(world, cfg.lookahead_m, cfg.goal_chord_margin_m)
     sequence = ref.finished()
     sampler = SlotSampler()
     driver.start(run_id or f"w{seed}")
@@ -206,6 +209,7 @@ def drive(seed: int, driver: Driver, ref: Reference, cfg: DriveConfig, run_id: s
             continue
         rec.path_m += float(np.hypot(*(after[:2] - before[:2])))
         rec.contact_ticks += int(hit)
+        rec.add_contact(info.collided_with)
         rec.collisions += int(hit and not in_contact)
         in_contact = hit
         rec.min_ped_clearance = min(rec.min_ped_clearance, clearance[-1])

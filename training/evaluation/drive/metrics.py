@@ -12,7 +12,11 @@ Per world (one run):
 - ``time_vs_expert`` / ``path_vs_expert``: mean ratio to the expert's time / path length on the *same*
   goals — goals both reached, starting where the expert started (the first goal, or one whose
   predecessor the driver also reached);
-- ``missed_slots``: share of due slots without an answer; ``stale_stops``: watchdog stops received.
+- ``missed_slots``: share of due slots without an answer; ``stale_stops``: watchdog stops received;
+- ``contact_by`` / ``stalled_by``: the scored goals' contact ticks per kind of thing touched (the wall, an
+  obstacle on the planner's map, an unmapped one, a pedestrian: ``training.world.env.CONTACT_KINDS``), and
+  the stalled goals per the kind they touched most — summed over worlds (:func:`contact_table`), to tell a
+  model that does not see from a local goal that cuts a mapped corner.
 
 Over worlds: the mean and a Student-t 95 % interval (worlds are the independent units), clipped to the
 metric's range (shares [0, 1], counts and ratios >= 0); a metric a world cannot have, such as a ratio without comparable goals, leaves that world out
@@ -29,6 +33,7 @@ import numpy as np
 
 from training.evaluation.drive.goals import CENSORED, REACHED
 from training.evaluation.drive.harness import RunLog
+from training.world.env import CONTACT_KINDS
 from training.world.robot import LOG_HZ
 
 METRICS: tuple[tuple[str, str, str], ...] = (
@@ -74,6 +79,8 @@ def world_metrics(log: RunLog, expert: RunLog | None) -> dict[str, Any]:
         "stale_stops": float(log.stale),
         "time_vs_expert": math.nan,
         "path_vs_expert": math.nan,
+        "contact_by": {k: int(sum(g.contact_by.get(k, 0) for g in scored)) for k in CONTACT_KINDS},
+        "stalled_by": {k: sum(_stalled(g) and _main_contact(g) == k for g in scored) for k in CONTACT_KINDS},
     }  # fmt: skip
     if expert is not None and log is not expert:
         ref = {g.index: g for g in expert.goals if g.outcome == REACHED}
@@ -97,6 +104,12 @@ def world_metrics(log: RunLog, expert: RunLog | None) -> dict[str, Any]:
 def _stalled(goal: Any) -> bool:
     ticks = (goal.seconds or 0.0) * LOG_HZ
     return goal.outcome != REACHED and ticks > 0 and goal.contact_ticks >= STALL_SHARE * ticks
+
+
+def _main_contact(goal: Any) -> str | None:
+    """The kind a goal touched on most of its contact ticks (ties: the first in CONTACT_KINDS)."""
+    by = goal.contact_by
+    return max(CONTACT_KINDS, key=lambda k: (by.get(k, 0), -CONTACT_KINDS.index(k))) if by else None
 
 
 def mean_ci(values: Sequence[float], level: float = 0.95, bounds: tuple[float, float] | None = None) -> dict[str, float | int]:
@@ -129,6 +142,8 @@ def aggregate(per_world: list[dict[str, Any]]) -> dict[str, Any]:
     out["goals"] = int(sum(w["goals"] for w in per_world))
     out["reached"] = int(sum(w["reached"] for w in per_world))
     out["distance_m"] = round(float(sum(w["distance_m"] for w in per_world)), 1)
+    for key in ("contact_by", "stalled_by"):
+        out[key] = {k: int(sum(w[key][k] for w in per_world)) for k in CONTACT_KINDS}
     return out
 
 
@@ -151,3 +166,19 @@ def markdown_table(rows: dict[str, dict[str, Any]], notes: dict[str, str] | None
         cells = [label, *[_fmt(agg[key], kind, agg["worlds"]) for key, _, kind in METRICS], f"{agg['reached']} / {agg['goals']}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def contact_table(rows: dict[str, dict[str, Any]]) -> str:
+    """One row per driver that touched anything: its contact ticks by what was touched (share of all its
+    contact ticks, summed over worlds) and its stalled goals by what they were pressed against."""
+    cols = ["driver", "contact ticks", *CONTACT_KINDS, "stalled goals: " + " / ".join(CONTACT_KINDS)]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for name, agg in rows.items():
+        by, total = agg["contact_by"], sum(agg["contact_by"].values())
+        if total == 0:
+            continue
+        stalled = agg["stalled_by"]
+        cells = [name, str(total), *[f"{100 * by[k] / total:.0f} %" for k in CONTACT_KINDS],
+                 " / ".join(str(stalled[k]) for k in CONTACT_KINDS)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n" if len(lines) > 2 else ""
