@@ -114,6 +114,10 @@ def test_goal_reached_then_wall_collision_then_timeout() -> None:
     assert second.contact_by == {"wall": second.contact_ticks} and third.contact_by == {"wall": third.contact_ticks}
     assert m["stalled_by"] == {"wall": 1, "mapped": 0, "unmapped": 0, "pedestrian": 0}
     assert m["contact_by"]["wall"] == first.contact_ticks + second.contact_ticks + third.contact_ticks
+    # ... and tick by tick, for the top-down picture's marks.
+    assert len(log.contact_kind) == len(log.contact)
+    assert {k for k, c in zip(log.contact_kind, log.contact, strict=True) if c} == {"wall"}
+    assert all(k is None for k, c in zip(log.contact_kind, log.contact, strict=True) if not c)
 
 
 def test_stop_on_collision_and_censoring() -> None:

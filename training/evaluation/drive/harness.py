@@ -112,6 +112,9 @@ class RunLog:
     observations: list[tuple[int, bytes, np.ndarray]] = field(default_factory=list)  # (slot, jpeg, goal), vision drivers
     gif: list[tuple[np.ndarray, np.ndarray | None]] = field(default_factory=list)  # (rgb, waypoints) per slot
     answer_wall_s: list[float] = field(default_factory=list)
+    # (T,) what each tick's first blocked substep overlapped (training.world.env.CONTACT_KINDS; None: no
+    # contact); empty for the expert's reference runs, which record contact only as ``contact``.
+    contact_kind: list[str | None] = field(default_factory=list)
 
     @property
     def distance_m(self) -> float:
@@ -201,6 +204,7 @@ def drive(seed: int, driver: Driver, ref: Reference, cfg: DriveConfig, run_id: s
         hit = info.collisions > 0
         poses.append(after)
         contact.append(hit)
+        log.contact_kind.append(info.collided_with)
         peds.append(world.crowd.pos.copy())
         clearance.append(min(tick_clear[0], ped_clearance(world)))
         if rec is None and active is not None:  # the first answer is in force: the first goal's clock starts

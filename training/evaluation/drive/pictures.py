@@ -1,7 +1,9 @@
 """Pictures of closed-loop runs: a top-down map per run, and the camera view with the predicted path drawn in.
 
 - :func:`topdown_png`: arena, obstacles (mapped grey, unmapped orange), pedestrian tracks, the expert's
-  path (dashed) and the driver's, the goals (numbered; green reached, red not, white open at the end), contact marks (red x).
+  path (dashed) and the driver's, the goals (numbered; green reached, red not, white open at the end), and
+  contact marks (x, coloured by what was touched: red a mapped obstacle, navy an unmapped one, black the
+  wall, pink a pedestrian).
 - :func:`camera_gif`: the slot frames of a run (upscaled), each with the answer's waypoints projected
   onto the floor through the camera's pinhole model (0.6 m high, 90° horizontal FOV, looking ahead).
 Files are written atomically.
@@ -18,7 +20,11 @@ import numpy as np
 from export.atomic import atomic_write_bytes
 from training.evaluation.drive.goals import CENSORED, REACHED
 from training.evaluation.drive.harness import RunLog
+from training.world.env import CONTACT_KINDS
 from training.world.scene import Layout
+
+#: Contact marks by what was touched (unmapped obstacles themselves are drawn orange, mapped ones grey).
+_CONTACT_COLOURS = {"wall": "black", "mapped": "#d62728", "unmapped": "#1a1a80", "pedestrian": "#e377c2"}
 
 
 def _obstacles(ax, layout: Layout, unmapped: bool) -> None:  # noqa: ANN001 - a matplotlib Axes
@@ -56,7 +62,14 @@ def topdown_png(path: Path, layout: Layout, run: RunLog, expert: RunLog | None =
     ax.plot(run.poses[:, 0], run.poses[:, 1], color="#1f77b4", lw=1.8, zorder=5, label=run.driver)
     ax.plot(*run.poses[0, :2], "o", color="#1f77b4", ms=8, zorder=6)
     hits = np.flatnonzero(run.contact)
-    if len(hits):
+    if len(hits) and len(run.contact_kind) == len(run.contact):  # marks by what was touched
+        kinds = np.asarray([k or "" for k in run.contact_kind])
+        for kind in CONTACT_KINDS:
+            at = np.flatnonzero(kinds == kind)
+            if len(at):
+                ax.plot(run.poses[at + 1, 0], run.poses[at + 1, 1], "x", color=_CONTACT_COLOURS[kind], ms=7, mew=2,
+                        zorder=7, label=f"contact: {kind} ({len(at)} ticks)")
+    elif len(hits):
         ax.plot(run.poses[hits + 1, 0], run.poses[hits + 1, 1], "x", color="red", ms=7, mew=2, zorder=7,
                 label=f"contact ({len(hits)} ticks)")
     for g in run.goals:  # green reached, red failed / timed out, white still open when the run ended
