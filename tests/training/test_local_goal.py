@@ -155,12 +155,11 @@ def test_planner_ignores_pedestrians_and_unmapped_obstacles() -> None:
     assert float(world.layout.static.sdf(seeing).min()) > world.limits.radius
 
 
-
 def test_visible_point_pulls_a_corner_cutting_plan_point_back_to_a_clear_chord() -> None:
     """A wall across the way: the route rounds its end, and the straight line to the point 6 m along it passes
-    within the robot's radius of the wall's end; the visible point is the farthest route point whose chord clears the wall by the robot's
-    radius + margin. With nothing in the way the two are the same point."""
-    from training.world.local_goal import RoutePlanner, route_planner
+    within the robot's radius of the wall's end; the visible point is the farthest route point whose chord clears
+    the wall by the robot's radius + margin. With nothing in the way the two are the same point."""
+    from training.world.local_goal import ROUTE_STEP_M, RoutePlanner, resample, route_planner
     from training.world.scene import StaticMap
 
     wall = np.array([[-0.5, 3.0, 2.5, 0.2, 1.0, 0.0]])  # x in [-3, 2], y in [2.8, 3.2]
@@ -178,8 +177,6 @@ def test_visible_point_pulls_a_corner_cutting_plan_point_back_to_a_clear_chord()
     assert chord_clearance(plan) < planner.radius  # a robot on the plain point's chord grazes the wall's end
     assert chord_clearance(seen) >= planner.radius + margin - 0.02  # (the check samples chords every 0.1 m)
     # The visible point is a route sample short of the plain one, and one sample farther is not clear.
-    from training.world.local_goal import ROUTE_STEP_M, resample
-
     line = planner.polyline(start, far)
     arclengths = np.arange(lookahead, 0.0, -ROUTE_STEP_M)
     k = int(np.argmin(np.hypot(*(resample(line, arclengths) - seen).T)))

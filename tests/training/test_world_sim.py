@@ -14,7 +14,7 @@ from export.contract import integrate_unicycle, wrap_angle
 from training.world.env import CONTACT_KINDS, World
 from training.world.quality import expert_quality
 from training.world.run import run_world
-from training.world.scene import WorldConfig, generate_layout
+from training.world.scene import StaticMap, WorldConfig, generate_layout
 
 REPO = Path(__file__).resolve().parents[2]
 _HASH_SNIPPET = (
@@ -132,8 +132,6 @@ def test_contact_names_what_the_robot_touched() -> None:
     lay, r = world.layout, world.limits.radius
     world.crowd.pos[:] = [[-8.0, -8.0]]
     mapped, unmapped = np.array([[3.0, 0.0, 0.5, 1.0]]), np.array([[-3.0, 0.0, 0.5, 1.0]])
-    from training.world.scene import StaticMap
-
     lay.planner_map = StaticMap(mapped, lay.boxes, lay.config.arena_half)
     lay.static = StaticMap(np.concatenate([mapped, unmapped]), lay.boxes, lay.config.arena_half)
     where = {None: (0.0, 5.0), "wall": (lay.config.arena_half - r + 0.05, 5.0), "mapped": (3.0 - 0.5 - r + 0.05, 0.0),
