@@ -107,7 +107,7 @@ class RoutePlanner:
 
         The route rounds mapped obstacles with a margin, but the straight line to a point metres along it can
         cut their corners; a path follower aims at what it can reach in a straight line. No sample clear:
-        the first one, :data:`ROUTE_STEP_M` ahead.
+        the nearest one (at most :data:`ROUTE_STEP_M` along the route).
         """
         start = np.asarray(xy, np.float64).reshape(2)
         s = np.arange(float(lookahead_m), 0.0, -ROUTE_STEP_M)  # (K,) arclengths, farthest first
