@@ -267,7 +267,8 @@ def test_cli_bad_arguments_exit_2_with_one_line(tmp_path: Path, capsys: pytest.C
     from training.cli import evaluate
 
     for argv in (["--worlds", "0", "--baselines", "expert"], ["--model", str(tmp_path / "nope")],
-                 ["--camera-hz", "7", "--baselines", "pursuit"], ["--baselines", "bogus"]):
+                 ["--camera-hz", "7", "--baselines", "pursuit"], ["--baselines", "bogus"],
+                 ["--goal-chord-margin", "-0.1", "--baselines", "pursuit"]):
         assert evaluate(["drive", *argv, "--out", str(tmp_path)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("vanp-eval drive: error:")
@@ -299,6 +300,27 @@ def test_cli_blocked_turn_off_is_the_old_collision_response_and_is_recorded(tmp_
     assert reports["on"]["config"]["blocked_turn"] is True and reports["off"]["config"]["blocked_turn"] is False
     paths = {f: r["drivers"]["pursuit-1.5m"]["goals"] for f, r in reports.items()}
     assert paths["on"] != paths["off"]  # the response reached the world
+
+
+def test_cli_goal_chord_margin_reaches_the_drivers_and_is_recorded(tmp_path: Path) -> None:
+    """``--goal-chord-margin`` as a user runs it: pursuit aims at another point (its paths change), drive.json and
+    drive.md say which local goal ran, and drive.md says what the contacts were with."""
+    import json
+
+    from training.cli import evaluate
+
+    reports = {}
+    for margin in (None, "0.1"):
+        out = tmp_path / str(margin)
+        flag = [] if margin is None else ["--goal-chord-margin", margin]
+        assert evaluate(["drive", "--baselines", "pursuit", "--pursuit-lookahead-m", "4", "--worlds", "1", "--minutes",
+                         "1", "--pictures", "0", *flag, "--out", str(out)]) == 0
+        reports[margin] = (json.loads((out / "drive.json").read_text()), (out / "drive.md").read_text())
+    (plain, plain_md), (chord, chord_md) = reports[None], reports["0.1"]
+    assert plain["config"]["goal_chord_margin_m"] is None and chord["config"]["goal_chord_margin_m"] == 0.1
+    assert "pulled back to a chord clear of the map by 0.1 m" in chord_md and "pulled back" not in plain_md
+    assert plain["drivers"]["pursuit-4m"]["goals"] != chord["drivers"]["pursuit-4m"]["goals"]
+    assert "What the drivers touched" in plain_md  # pursuit at 4 m grazes this world's obstacles
 
 
 def test_cli_end_to_end_inproc(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -430,8 +452,10 @@ def test_pursuit_hits_an_unmapped_obstacle_across_its_route_and_the_expert_does_
     assert log.goals[0].contact_by == {"unmapped": log.goals[0].contact_ticks}  # the box the map lacks
     m = world_metrics(log, reference_log(ref, 40.0))
     assert m["collision_goals"] > 0
-    table = contact_table({"pursuit": aggregate([m])})
-    assert "| pursuit | " in table and "| 0 % | 0 % | 100 % | 0 % |" in table
+    agg = aggregate([m])
+    table = contact_table({"pursuit": agg})
+    per_100m = 100.0 * log.goals[0].contact_ticks / agg["distance_m"]
+    assert f"| pursuit | {log.goals[0].contact_ticks} | 0 % (0) | 0 % (0) | 100 % ({per_100m:.0f}) | 0 % (0) |" in table
     # Without the box both arrive cleanly: the contact is the unmapped obstacle's doing.
     clean = drive(seed, PursuitDriver(), expert_reference(seed, 40.0, EMPTY, first_goal=goal),
                   DriveConfig(seconds=40.0, lookahead_m=1.5, world=EMPTY))

@@ -222,8 +222,8 @@ def run(args: argparse.Namespace) -> int:
 def _contact_section(table: str) -> str:
     if not table:
         return ""
-    return ("\nWhat the drivers touched: each kind's share of the scored goals' contact ticks, summed over worlds (a stalled goal counts "
-            "for what it touched most):\n\n" + table)
+    return ("\nWhat the drivers touched: each kind's share of the scored goals' contact ticks and those ticks per 100 m "
+            "driven, summed over worlds (a stalled goal counts for what it touched most):\n\n" + table)
 
 
 def _jsonable(obj: Any, np: Any) -> Any:

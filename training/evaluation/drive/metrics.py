@@ -168,17 +168,22 @@ def markdown_table(rows: dict[str, dict[str, Any]], notes: dict[str, str] | None
     return "\n".join(lines) + "\n"
 
 
+def _per_100m(ticks: int, metres: float) -> str:
+    return f"{100.0 * ticks / metres:.0f}" if metres > 1.0 else "–"
+
+
 def contact_table(rows: dict[str, dict[str, Any]]) -> str:
-    """One row per driver that touched anything: its contact ticks by what was touched (share of all its
-    contact ticks, summed over worlds) and its stalled goals by what they were pressed against."""
-    cols = ["driver", "contact ticks", *CONTACT_KINDS, "stalled goals: " + " / ".join(CONTACT_KINDS)]
+    """One row per driver that touched anything: its contact ticks by what was touched (share of all its contact
+    ticks and ticks per 100 m driven, summed over worlds) and its stalled goals by what they were pressed against."""
+    cols = ["driver", "contact ticks", *[f"{k}: share (per 100 m)" for k in CONTACT_KINDS],
+            "stalled goals: " + " / ".join(CONTACT_KINDS)]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for name, agg in rows.items():
-        by, total = agg["contact_by"], sum(agg["contact_by"].values())
+        by, total, metres = agg["contact_by"], sum(agg["contact_by"].values()), agg["distance_m"]
         if total == 0:
             continue
         stalled = agg["stalled_by"]
-        cells = [name, str(total), *[f"{100 * by[k] / total:.0f} %" for k in CONTACT_KINDS],
+        cells = [name, str(total), *[f"{100 * by[k] / total:.0f} % ({_per_100m(by[k], metres)})" for k in CONTACT_KINDS],
                  " / ".join(str(stalled[k]) for k in CONTACT_KINDS)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n" if len(lines) > 2 else ""
