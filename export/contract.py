@@ -131,6 +131,10 @@ class GoalSpec:
     lookahead_m: float = 5.0  # planner / path-distance: the L a robot should send (m along its route)
     lookahead_range_m: tuple[float, float] = (3.0, 8.0)  # planner / path-distance: L drawn in this range in training
     normalization: str = "none"  # "unit": the graph divides the (distance, bearing) pair by its norm (reference)
+    # planner: the point is pulled back to the farthest route point (0.25 m steps) whose straight chord from the
+    # robot keeps its radius plus this many metres from the planner's map (a line-of-sight goal); None: the plain
+    # point. Written only when set, so a contract without it reads as before.
+    chord_margin_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.definition not in GOAL_DEFINITIONS:
@@ -141,6 +145,9 @@ class GoalSpec:
         if not (0 < lo <= hi and lo <= self.lookahead_m <= hi):
             raise ContractError(f"goal.lookahead_m ({self.lookahead_m}) must lie in goal.lookahead_range_m "
                                 f"{list(self.lookahead_range_m)} with 0 < low <= high")
+        if self.chord_margin_m is not None and not (self.chord_margin_m >= 0 and self.definition == "planner"):
+            raise ContractError(f"goal.chord_margin_m must be >= 0 and needs goal.definition planner, got "
+                                f"{self.chord_margin_m} with {self.definition!r}")
 
 
 @dataclass(frozen=True)
@@ -171,6 +178,8 @@ class Contract:
     def to_dict(self) -> dict[str, Any]:
         """Nested plain-JSON dict (tuples become lists)."""
         out: dict[str, Any] = json.loads(json.dumps(asdict(self)))
+        if out["goal"]["chord_margin_m"] is None:  # optional: absent means the plain planner point
+            del out["goal"]["chord_margin_m"]
         return out
 
     @classmethod
@@ -311,6 +320,8 @@ def _check_type(name: str, annotation: str, value: Any) -> None:
         ok = isinstance(value, int) and not isinstance(value, bool)
     elif annotation == "float":
         ok = is_num(value)
+    elif annotation == "float | None":
+        ok = value is None or is_num(value)
     elif annotation == "str":
         ok = isinstance(value, str)
     elif annotation.startswith("tuple[float"):

@@ -268,7 +268,8 @@ def test_cli_bad_arguments_exit_2_with_one_line(tmp_path: Path, capsys: pytest.C
 
     for argv in (["--worlds", "0", "--baselines", "expert"], ["--model", str(tmp_path / "nope")],
                  ["--camera-hz", "7", "--baselines", "pursuit"], ["--baselines", "bogus"],
-                 ["--goal-chord-margin", "-0.1", "--baselines", "pursuit"]):
+                 ["--goal-chord-margin", "-0.1", "--baselines", "pursuit"],
+                 ["--goal-chord-margin", "far", "--baselines", "pursuit"]):
         assert evaluate(["drive", *argv, "--out", str(tmp_path)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("vanp-eval drive: error:")
@@ -317,8 +318,10 @@ def test_cli_goal_chord_margin_reaches_the_drivers_and_is_recorded(tmp_path: Pat
                          "1", "--pictures", "0", *flag, "--out", str(out)]) == 0
         reports[margin] = (json.loads((out / "drive.json").read_text()), (out / "drive.md").read_text())
     (plain, plain_md), (chord, chord_md) = reports[None], reports["0.1"]
-    assert plain["config"]["goal_chord_margin_m"] is None and chord["config"]["goal_chord_margin_m"] == 0.1
-    assert "pulled back to a chord clear of the map by 0.1 m" in chord_md and "pulled back" not in plain_md
+    assert plain["config"]["goal_chord_margin_m"] == {"pursuit-4m": None}  # default 'model': a baseline's is plain
+    assert chord["config"]["goal_chord_margin_m"] == {"pursuit-4m": 0.1}
+    assert chord["drivers"]["pursuit-4m"]["goal_chord_margin_m"] == 0.1
+    assert "pulled back to a chord clear of the map: pursuit-4m 0.1 m" in chord_md and "pulled back" not in plain_md
     assert plain["drivers"]["pursuit-4m"]["goals"] != chord["drivers"]["pursuit-4m"]["goals"]
     assert "What the drivers touched" in plain_md  # pursuit at 4 m grazes this world's obstacles
 
@@ -386,6 +389,62 @@ def test_dagger_runs_log_the_planner_route_as_expert_runs_do() -> None:
     bad, _ = dagger_run(SEED, ticks, Scripted(0.3, 0.8), beta=0.0)
     assert bad.route is not None and bad.route.shape == own.route.shape
     assert np.abs(bad.route - own.route).max() > 0.1  # the route from where the bad policy took the robot
+
+
+def test_dagger_hands_a_line_of_sight_trained_policy_the_line_of_sight_goal() -> None:
+    """A policy trained with ``data.goal_chord_margin_m`` is driven, in its DAgger round, with the goal it was trained
+    on: at every tick the goal it is given is the harness's visible point (``planner_local_goal`` with the margin),
+    which differs from the plain plan point where the chord to it cuts a mapped obstacle."""
+    from training.evaluation.drive.dagger import dagger_run
+    from training.evaluation.drive.goals import planner_local_goal
+
+    class Recording(Scripted):
+        def __init__(self) -> None:
+            super().__init__(0.8, 0.0)  # straight ahead: in this world, past a mapped obstacle's corner
+            self.goals: list[np.ndarray] = []
+
+        def frame(self, frame: Frame) -> Plan | None:
+            self.goals.append(np.asarray(frame.goal, np.float64))
+            return super().frame(frame)
+
+    ticks, seed = 40, SEED + 2
+    seen, plain = Recording(), Recording()
+    run, _ = dagger_run(seed, ticks, seen, beta=0.0, chord_margin_m=0.1)
+    dagger_run(seed, ticks, plain, beta=0.0)
+    world = World()
+    world.reset(seed)
+    visible, plan = planner_local_goal(world, 4.0, 0.1), planner_local_goal(world, 4.0)
+    far = run.far_goal  # (T, 2) world frame, as the expert held it at each tick
+    assert far is not None
+    want = np.asarray([visible(run.gt[k], far[k]) for k in range(ticks)])
+    np.testing.assert_allclose(np.asarray(seen.goals), want, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(plain.goals), [plan(run.gt[k], far[k]) for k in range(ticks)], atol=1e-5)
+    assert (np.abs(np.asarray(seen.goals) - np.asarray(plain.goals)).max(axis=1) > 1e-3).any()
+
+
+def test_a_policy_trained_on_the_line_of_sight_goal_is_driven_with_it(three_worlds: Path, tmp_path: Path) -> None:
+    """``data.goal_chord_margin_m`` travels from training to driving: the checkpoint's contract records it, and
+    ``vanp-eval drive`` (default ``--goal-chord-margin model``) drives that model with it, recorded per driver;
+    ``off`` drives it with the plain point."""
+    import json
+
+    from training.cli import evaluate, train
+    from training.policy_checkpoint import load_policy
+
+    runs = tmp_path / "runs"
+    assert train(["downstream", "--config", "training/configs/downstream-goal-only.yaml", f"data.root={three_worlds}",
+                  "data.goal=planner", "data.goal_chord_margin_m=0.1", "data.curate=false", "optim.epochs=1",
+                  "optim.batch_size=4", f"run.runs_dir={runs}", "run.name=los"]) == 0
+    ckpt = runs / "los" / "checkpoints" / "policy.safetensors"
+    assert load_policy(ckpt)[1].goal.chord_margin_m == 0.1
+    margins = {}
+    for flag in ("model", "off"):
+        out = tmp_path / flag
+        assert evaluate(["drive", "--model", str(ckpt), "--label", "los", "--baselines", "pursuit", "--worlds", "1",
+                         "--minutes", "0.1", "--pictures", "0", "--gifs", "0", "--goal-chord-margin", flag,
+                         "--out", str(out)]) == 0
+        margins[flag] = json.loads((out / "drive.json").read_text())["config"]["goal_chord_margin_m"]
+    assert margins == {"model": {"pursuit-1.5m": None, "los": 0.1}, "off": {"pursuit-1.5m": None, "los": None}}
 
 
 def test_dagger_synth_writes_a_dataset(tmp_path: Path) -> None:

@@ -256,3 +256,76 @@ def test_a_version_1_contract_survives_metadata_round_trips() -> None:
     v1["goal"]["definition"] = "planner"
     with pytest.raises(ContractError, match="version 1"):
         Contract.from_dict(v1)
+
+
+# ---- the line-of-sight goal in training (data.goal_chord_margin_m) -----------------------------------
+
+
+def test_line_of_sight_training_goal_is_the_drive_harness_visible_point(world_dataset: Path) -> None:
+    """Training's ``goal_chord_margin_m`` goal, read off the logged route and the rebuilt planner map, is the point
+    ``vanp-eval drive --goal-chord-margin`` hands a robot in the same state; some windows' goals move, the rest
+    equal the plain planner point."""
+    from training.evaluation.drive.goals import planner_local_goal
+    from training.world.env import World
+    from training.world.layouts import trajectory_layout, world_config_of
+
+    data = Dataset.open(world_dataset)
+    spec = ActionSpec()
+    plain = WindowIndex(data, "train", WindowConfig(goal="planner", goal_lookahead_m=(4.0, 4.0)), spec)
+    seen = WindowIndex(data, "train", WindowConfig(goal="planner", goal_lookahead_m=(4.0, 4.0),
+                                                   goal_chord_margin_m=0.1), spec, cache=plain.cache)
+    g_plain, g_seen = plain._goal(plain.centers, None)[0], seen._goal(seen.centers, None)[0]
+    moved = np.abs(g_plain - g_seen).max(axis=1) > 1e-4
+    assert 0 < moved.sum() < len(moved)
+    world = World(world_config_of(data))
+    checked = agree = 0
+    for tid in data.split_ids("train"):
+        _, gt = trajectory_layout(world, data, tid, "test")
+        traj, o = data.trajectory(tid), seen.cache.offsets[tid]
+        visible = planner_local_goal(world, 4.0, 0.1)
+        for pos in np.flatnonzero((seen.centers >= o) & (seen.centers < o + len(gt))):
+            k = int(seen.centers[pos] - o)
+            fx, fy = traj.far_goal[k]  # robot frame at k -> world
+            c, s = np.cos(gt[k, 2]), np.sin(gt[k, 2])
+            far = np.array([gt[k, 0] + c * fx - s * fy, gt[k, 1] + s * fx + c * fy])
+            checked += 1
+            agree += int(np.abs(visible(gt[k], far) - g_seen[pos]).max() < 1e-3)
+    # Chords are checked at points spaced by their own length's rule on either side (<= 0.1 m apart): a chord
+    # grazing the margin within that spacing may be judged differently; nearly all agree.
+    assert checked == len(seen.centers) and agree >= 0.98 * checked, (agree, checked)
+
+
+def test_line_of_sight_goal_is_refused_where_it_cannot_be_made(ds: Dataset) -> None:
+    """No world to rebuild (a dataset with routes but no world seeds), a goal that is not the planner's, a negative
+    margin: each refused, naming the option."""
+    from training.downstream.config import DataConfig
+    from training.errors import ConfigError
+
+    with pytest.raises(DatasetError, match="goal_chord_margin_m"):
+        _index(ds, goal="planner", goal_chord_margin_m=0.1)
+    with pytest.raises(DatasetError, match="goal_chord_margin_m"):
+        WindowConfig(goal="paper", goal_chord_margin_m=0.1)
+    with pytest.raises(DatasetError, match="goal_chord_margin_m"):
+        WindowConfig(goal="planner", goal_chord_margin_m=-0.1)
+    with pytest.raises(ConfigError, match="data.goal_chord_margin_m"):
+        DataConfig(goal_chord_margin_m=-1.0)
+    with pytest.raises(ConfigError, match="data.goal_chord_margin_m"):
+        DataConfig(goal="path-distance", goal_chord_margin_m=0.1)
+
+
+def test_contract_carries_the_chord_margin_only_when_set() -> None:
+    """A model trained on the line-of-sight goal says so in its contract (robots must send that point); one trained
+    without writes no such field, so its metadata reads as before; a bad value is refused."""
+    plain = Contract(goal=GoalSpec(definition="planner"))
+    assert "chord_margin_m" not in plain.to_dict()["goal"]
+    assert Contract.from_metadata(plain.to_metadata()).goal.chord_margin_m is None
+    seen = Contract(goal=GoalSpec(definition="planner", chord_margin_m=0.1))
+    assert Contract.from_metadata(seen.to_metadata()).goal.chord_margin_m == 0.1
+    with pytest.raises(ContractError, match="chord_margin_m"):
+        GoalSpec(definition="paper", chord_margin_m=0.1)
+    with pytest.raises(ContractError, match="chord_margin_m"):
+        GoalSpec(definition="planner", chord_margin_m=-0.5)
+    tampered = seen.to_dict()
+    tampered["goal"]["chord_margin_m"] = "wide"
+    with pytest.raises(ContractError, match="chord_margin_m"):
+        Contract.from_dict(tampered)

@@ -13,6 +13,10 @@ A window at current step ``t`` of a trajectory holds
   ``goal_short``); ``paper`` — the odometry position ``h`` steps ahead; ``reference`` — the same,
   with ``h`` drawn in ``goal_horizon`` (the model normalizes the pair inside its graph).
   L is drawn per window in ``goal_lookahead_m``, h in ``goal_horizon`` (fixed when lo == hi);
+  ``goal_chord_margin_m`` (``planner`` only, built-in-world datasets): the point is pulled back to the
+  farthest route sample whose straight chord from the robot keeps its radius plus this margin from the
+  planner's map (the world layout rebuilt from each trajectory's seed, :mod:`training.world.layouts`),
+  the line-of-sight goal ``vanp-eval drive --goal-chord-margin`` hands a robot;
   ``auto`` is ``planner`` for a dataset with plans and ``paper`` for one without (older datasets).
 So a trajectory of n steps yields ``n - τP - τF + 1`` windows (none if shorter than τP + τF).
 
@@ -56,6 +60,7 @@ class WindowConfig:
     goal_horizon: tuple[int, int] = (20, 20)  # paper / reference: goal this many steps ahead, sampled in [lo, hi]
     goal: str = "auto"  # one of GOAL_CHOICES (see the module docstring)
     goal_lookahead_m: tuple[float, float] = (5.0, 5.0)  # planner / path-distance: L, sampled in [lo, hi]
+    goal_chord_margin_m: float | None = None  # planner: pull the point back to a clear chord (None: the plain point)
     curate: bool = True
     min_frame_change: float = 0.5  # mean |Δpixel| (0..255) between consecutive frames; below = static
     standstill_v: float = 0.05  # m/s: mean |v| over the future below this ...
@@ -73,6 +78,11 @@ class WindowConfig:
         llo, lhi = self.goal_lookahead_m
         if not (0 < llo <= lhi):
             raise DatasetError(f"goal_lookahead_m must satisfy 0 < lo <= hi, got {self.goal_lookahead_m}")
+        if self.goal_chord_margin_m is not None:
+            if not self.goal_chord_margin_m >= 0:
+                raise DatasetError(f"goal_chord_margin_m must be >= 0 (metres) or None, got {self.goal_chord_margin_m}")
+            if self.goal not in ("auto", "planner"):
+                raise DatasetError(f"goal_chord_margin_m needs the planner goal (goal: planner), not {self.goal!r}")
 
 
 def window_steps(n: int, n_past: int, n_future: int) -> np.ndarray:
@@ -233,6 +243,13 @@ class WindowIndex:
                 remaining = self.arclen[o + n - 1] - self.arclen[o + steps[keep]]
                 short += int((remaining < cfg.goal_lookahead_m[1]).sum())
         self.centers = np.concatenate(rows).astype(np.int64) if rows else np.zeros(0, np.int64)
+        # (total_frames, K) whether each route sample's chord from the robot is clear (goal_chord_margin_m).
+        self.route_clear: np.ndarray | None = None
+        if cfg.goal_chord_margin_m is not None:
+            if self.goal_definition != "planner":
+                raise DatasetError(f"{ds.root}: goal_chord_margin_m needs the planner goal; this dataset's goal is "
+                                   f"{self.goal_definition!r} (no planner routes)")
+            self.route_clear = self._route_clear(ds, ids, cfg.goal_chord_margin_m)
         if self.goal_definition == "planner" and self.route is not None:
             reach = (self.route.shape[1] - 1) * self.route_step
             if cfg.goal_lookahead_m[1] > reach + 1e-9:
@@ -247,6 +264,25 @@ class WindowIndex:
                 f"{ds.root}: split {split!r} has no windows of {cfg.n_past}+{cfg.n_future} steps "
                 f"({too_short} trajectories too short, {total - self.report.kept} windows curated away)"
             )
+
+    def _route_clear(self, ds: Dataset, ids: list[str], margin_m: float) -> np.ndarray:
+        """(total_frames, K) bool: each logged route sample's chord from the true pose, clear of the planner's map."""
+        from training.world.env import World
+        from training.world.layouts import trajectory_layout, world_config_of
+        from training.world.local_goal import route_chords_clear
+        from training.world.robot import RobotLimits
+
+        assert self.route is not None
+        out = np.ones(self.route.shape[:2], bool)
+        # Only samples up to the longest L drawn (and the one past it) are ever asked about.
+        k = min(int(np.ceil(self.cfg.goal_lookahead_m[1] / self.route_step)) + 2, self.route.shape[1])
+        world = World(world_config_of(ds))
+        for tid in ids:
+            layout, gt = trajectory_layout(world, ds, tid, "goal_chord_margin_m (data.goal_chord_margin_m)")
+            o = self.cache.offsets[tid]
+            out[o : o + len(gt), :k] = route_chords_clear(layout.planner_map, gt, self.route[o : o + len(gt), :k],
+                                                          RobotLimits().radius + margin_m)
+        return out
 
     @staticmethod
     def _resolve_goal(ds: Dataset, ids: list[str], cfg: WindowConfig) -> str:
@@ -271,6 +307,8 @@ class WindowIndex:
                 i = np.minimum(np.floor(u).astype(np.int64), self.route.shape[1] - 2)
                 f = (u - i)[:, None]
                 xy = (1 - f) * self.route[c, i] + f * self.route[c, i + 1]  # (B, 2) robot frame at t
+                if self.route_clear is not None:
+                    xy = self._visible(c, u, i, xy)
                 goal = polar_goal(np.zeros((len(c), 3)), xy)
             else:
                 target = self.arclen[c] + lookahead
@@ -288,6 +326,22 @@ class WindowIndex:
         lo, hi = cfg.goal_horizon
         h = np.full(len(c), hi) if lo == hi else (rng or np.random.default_rng()).integers(lo, hi + 1, size=len(c))
         return polar_goal(self.pose[c], self.pose[c + h, :2]), h.astype(np.float32)
+
+    def _visible(self, c: np.ndarray, u: np.ndarray, i: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """The planner point pulled back to a clear chord: (B,) centres, fractional and floor sample indices, (B, 2).
+
+        The point at L stays when the chords to both route samples around it are clear; otherwise the farthest
+        sample below L with a clear chord, and sample 1 (one route step ahead) when none is
+        (:meth:`~training.world.local_goal.RoutePlanner.visible_point`'s rule on the logged route's samples).
+        """
+        assert self.route is not None and self.route_clear is not None
+        clear = self.route_clear[c]  # (B, K)
+        k = np.arange(clear.shape[1])[None, :]  # (1, K)
+        upper = np.minimum(np.ceil(u - 1e-9).astype(np.int64), clear.shape[1] - 1)  # (B,)
+        keep = clear[np.arange(len(c)), i] & clear[np.arange(len(c)), upper]
+        below = np.where(clear & (k >= 1) & (k <= i[:, None]), k, 0).max(axis=1)  # (B,) 0 = none clear
+        j = np.where(below >= 1, below, 1)
+        return np.where(keep[:, None], xy, self.route[c, j])
 
     def _curation_masks(self, v: np.ndarray, w: np.ndarray, offset: int, steps: np.ndarray) -> dict[str, np.ndarray]:
         cfg = self.cfg

@@ -36,6 +36,9 @@ class DataConfig(base.DataConfig):
     goal_horizon: tuple[int, int] = (20, 20)  # paper / reference: steps ahead, sampled in [lo, hi] in training
     goal_lookahead_m: tuple[float, float] = (3.0, 8.0)  # planner / path-distance: L, sampled in training
     goal_send_m: float = 5.0  # planner / path-distance: the L robots are told to send; validation and test use it
+    # planner: pull the point back to the farthest route sample whose straight chord keeps the robot's radius plus
+    # this margin (m) from the planner's map — the line-of-sight goal (built-in-world datasets); null: the plain point.
+    goal_chord_margin_m: float | None = None
     cache_dir: str | None = None  # frame-cache directory; None = <dataset>/.cache
 
     def __post_init__(self) -> None:
@@ -48,6 +51,12 @@ class DataConfig(base.DataConfig):
         if not (0 < lo <= self.goal_send_m <= hi):
             raise ConfigError(f"data.goal_send_m ({self.goal_send_m}) must lie in data.goal_lookahead_m "
                               f"{list(self.goal_lookahead_m)} with 0 < low")
+        if self.goal_chord_margin_m is not None:
+            if not self.goal_chord_margin_m >= 0:
+                raise ConfigError(f"data.goal_chord_margin_m must be >= 0 (metres) or null, got {self.goal_chord_margin_m}")
+            if self.goal not in ("auto", "planner"):
+                raise ConfigError(f"data.goal_chord_margin_m needs data.goal=planner (or auto on a dataset with plans), "
+                                  f"not {self.goal!r}")
 
 
 @dataclass

@@ -101,6 +101,7 @@ def make_index(ds: Dataset, split: str, cfg: DownstreamConfig, cache: FrameCache
         goal_horizon=(lo, hi) if train else (hi, hi),
         goal=d.goal,
         goal_lookahead_m=d.goal_lookahead_m if train else (d.goal_send_m, d.goal_send_m),
+        goal_chord_margin_m=d.goal_chord_margin_m,
         curate=d.curate,
     )
     return WindowIndex(ds, split, wcfg, contract.actions, cache=cache)
@@ -110,7 +111,7 @@ def goal_spec(cfg: DownstreamConfig, definition: str, base: GoalSpec) -> GoalSpe
     """The contract's goal section for a model trained on ``definition`` goals (``auto`` resolved)."""
     d = cfg.data
     return replace(base, definition=definition, horizon_steps=d.goal_horizon[1], lookahead_m=d.goal_send_m,
-                   lookahead_range_m=tuple(d.goal_lookahead_m),
+                   lookahead_range_m=tuple(d.goal_lookahead_m), chord_margin_m=d.goal_chord_margin_m,
                    normalization="unit" if definition == "reference" else "none")
 
 

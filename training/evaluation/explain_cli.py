@@ -75,7 +75,8 @@ def explain_checkpoints(checkpoints: dict[str, str], data: Path | str, out: Path
     g = contract.goal
     curate = bool(first[2].config.get("downstream", {}).get("data", {}).get("curate", True))
     wcfg = WindowConfig(n_past=max(tau, 1), n_future=contract.actions.horizon, goal_horizon=(g.horizon_steps, g.horizon_steps),
-                        goal=g.definition, goal_lookahead_m=(g.lookahead_m, g.lookahead_m), curate=curate)  # fmt: skip
+                        goal=g.definition, goal_lookahead_m=(g.lookahead_m, g.lookahead_m),
+                        goal_chord_margin_m=g.chord_margin_m, curate=curate)  # fmt: skip
     index = WindowIndex(ds, split, wcfg, contract.actions, cache=FrameCache(ds))
     n = len(index)
     pos = np.unique(np.linspace(0, n - 1, min(windows, n)).round().astype(np.int64))

@@ -123,13 +123,14 @@ def score_checkpoints(
     tau_max = max([history] + [c.input.n_frames for _, _, _, c, _ in loaded])
     horizons = {c.actions.horizon for _, _, _, c, _ in loaded}
     # The local goal as each model was trained to receive it (contract.goal; a version-1 contract is paper).
-    goal_h = {(c.goal.definition, c.goal.horizon_steps, c.goal.lookahead_m) for _, _, _, c, _ in loaded}
+    goal_h = {(c.goal.definition, c.goal.horizon_steps, c.goal.lookahead_m, c.goal.chord_margin_m)
+              for _, _, _, c, _ in loaded}
     if len(horizons) != 1 or len(goal_h) != 1:
-        raise UserError(f"checkpoints predict different horizons {sorted(horizons)} / goals {sorted(goal_h)}")
-    horizon, (goal_def, gh, look) = horizons.pop(), goal_h.pop()
+        raise UserError(f"checkpoints predict different horizons {sorted(horizons)} / goals {sorted(goal_h, key=str)}")
+    horizon, (goal_def, gh, look, margin) = horizons.pop(), goal_h.pop()
     curate = bool(loaded[0][4].config.get("downstream", {}).get("data", {}).get("curate", True))
     wcfg = WindowConfig(n_past=tau_max, n_future=horizon, goal_horizon=(gh, gh), goal=goal_def,
-                        goal_lookahead_m=(look, look), curate=curate)
+                        goal_lookahead_m=(look, look), goal_chord_margin_m=margin, curate=curate)
     scored: list[ScoredModel] = []
     for path, label, model, contract, ckpt in loaded:
         index = WindowIndex(ds, split, wcfg, contract.actions, cache=cache)
@@ -145,7 +146,7 @@ def score_checkpoints(
         "trajectories": len(ds.split_ids(split)),
         "windows": len(scored[0].predictions.pred),
         "window": {"n_past": tau_max, "n_future": horizon, "goal": goal_def, "goal_horizon": gh,
-                   "goal_lookahead_m": look, "curate": curate},
+                   "goal_lookahead_m": look, "goal_chord_margin_m": margin, "curate": curate},
         "definitions": DEFINITIONS,
         "models": [
             {"label": s.label, "checkpoint": s.checkpoint, **s.description, "metrics": s.metrics} for s in scored

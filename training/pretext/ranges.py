@@ -20,13 +20,10 @@ and flip show, so the target always describes the pixels the encoder was given.
 from __future__ import annotations
 
 import logging
-from dataclasses import fields
 from typing import Any
 
 import numpy as np
 import torch
-
-from training.errors import DatasetError
 
 log = logging.getLogger(__name__)
 
@@ -35,19 +32,6 @@ DENSE_COLUMNS = 65
 #: Columns the encoder predicts: the centres of equal slices of the (cropped) frame's width.
 TARGET_COLUMNS = 16
 MAX_RANGE = 5.0  # m
-#: A stored pose this far inside an obstacle means the rebuilt layout is not the dataset's world.
-LAYOUT_TOLERANCE_M = 0.02
-
-
-def _world_config(ds: Any) -> Any:
-    from training.world.scene import WorldConfig
-
-    stored = ds.manifest.provenance.get("world_config")
-    if not isinstance(stored, dict):
-        return WorldConfig()
-    known = {f.name for f in fields(WorldConfig)}
-    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in stored.items() if k in known}
-    return WorldConfig(**kwargs)
 
 
 def frame_ranges(ds: Any, offsets: dict[str, int], total_frames: int, ids: list[str],
@@ -59,29 +43,15 @@ def frame_ranges(ds: Any, offsets: dict[str, int], total_frames: int, ids: list[
     (no ground truth or world seed) or when its stored poses do not fit the rebuilt layout.
     """
     from training.world.env import World
+    from training.world.layouts import trajectory_layout, world_config_of
     from training.world.rays import column_bearings, frame_half_tan, ray_cast
-    from training.world.robot import RobotLimits
 
     out = np.zeros((total_frames, DENSE_COLUMNS), np.float32)
-    world = World(_world_config(ds))
-    radius = RobotLimits().radius
+    world = World(world_config_of(ds))
     rel = column_bearings(np.linspace(-1.0, 1.0, DENSE_COLUMNS), frame_half_tan(height, width))  # (C,)
     for tid in ids:
-        rec = ds.record(tid)
-        seed = rec.meta.get("world_seed")
-        traj = ds.trajectory(tid)
-        if seed is None or traj.gt is None:
-            raise DatasetError(f"{ds.root / tid}: loss.range_weight needs built-in-world data (a world seed and "
-                               "ground-truth poses); set loss.range_weight=0 for other datasets")
-        world.reset(int(seed))
-        sdf = world.layout.static.sdf
-        gt = np.asarray(traj.gt, np.float64)  # (n, 3)
-        inside = sdf(gt[:, :2]) < radius - LAYOUT_TOLERANCE_M
-        if inside.any():
-            k = int(np.argmax(inside))
-            raise DatasetError(f"{ds.root / tid}: its pose at tick {k} lies inside an obstacle of world seed {seed} "
-                               "as rebuilt now: the world code changed since this dataset was made; re-synthesize it")
-        depth = ray_cast(sdf, gt[:, :2], gt[:, 2:3] + rel[None], MAX_RANGE)  # (n, C) m
+        layout, gt = trajectory_layout(world, ds, tid, "loss.range_weight (set it to 0 for other datasets)")
+        depth = ray_cast(layout.static.sdf, gt[:, :2], gt[:, 2:3] + rel[None], MAX_RANGE)  # (n, C) m
         o = offsets[tid]
         out[o : o + len(gt)] = (depth / MAX_RANGE).astype(np.float32)
     return out

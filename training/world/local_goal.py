@@ -112,12 +112,49 @@ class RoutePlanner:
         start = np.asarray(xy, np.float64).reshape(2)
         s = np.arange(float(lookahead_m), 0.0, -ROUTE_STEP_M)  # (K,) arclengths, farthest first
         points = resample(self.polyline(start, far_goal_xy), s)  # (K, 2)
-        need = min(self.radius + float(margin_m), float(self.map.sdf(start)))
-        n = int(np.ceil(float(lookahead_m) / CHORD_STEP_M)) + 1
-        t = np.linspace(0.0, 1.0, n)[None, :, None]  # (1, n, 1)
-        chords = start + t * (points[:, None] - start)  # (K, n, 2): every candidate's chord, sampled
-        clear = self.map.sdf(chords).min(axis=1) >= need - 1e-9  # (K,)
+        clear = chords_clear(self.map, start[None], points[None], self.radius + float(margin_m),
+                             float(lookahead_m))[0]  # (K,)
         return points[int(np.argmax(clear)) if clear.any() else len(s) - 1]
+
+
+def chords_clear(static_map: StaticMap, starts: np.ndarray, ends: np.ndarray, clearance_m: float,
+                 length_m: float) -> np.ndarray:
+    """(N, 2) starts, (N, K, 2) ends -> (N, K) bool: whether each straight chord keeps ``clearance_m`` from the map.
+
+    A start already closer to a surface than ``clearance_m`` is held to its own clearance (a robot pressed
+    against an obstacle can still aim away from it). Each chord is checked at the same ``ceil(length_m /
+    CHORD_STEP_M) + 1`` evenly spaced points, so chords up to ``length_m`` long are checked at most
+    :data:`CHORD_STEP_M` apart (the local goal's ``visible_point`` and training's ``goal_chord_margin_m``
+    share this rule).
+    """
+    starts = np.asarray(starts, np.float64).reshape(-1, 2)
+    ends = np.asarray(ends, np.float64).reshape(len(starts), -1, 2)
+    need = np.minimum(float(clearance_m), static_map.sdf(starts))  # (N,)
+    n = int(np.ceil(float(length_m) / CHORD_STEP_M)) + 1
+    t = np.linspace(0.0, 1.0, n)[None, None, :, None]  # (1, 1, n, 1)
+    chords = starts[:, None, None] + t * (ends[:, :, None] - starts[:, None, None])  # (N, K, n, 2), sampled
+    return static_map.sdf(chords).min(axis=2) >= need[:, None] - 1e-9  # (N, K)
+
+
+def route_chords_clear(static_map: StaticMap, poses: np.ndarray, routes: np.ndarray, clearance_m: float,
+                       chunk: int = 64) -> np.ndarray:
+    """(n, 3) world poses, (n, K, 2) routes in each pose's robot frame -> (n, K) bool :func:`chords_clear`.
+
+    What a dataset's logged routes need for training on the line-of-sight goal (``data.goal_chord_margin_m``):
+    for every tick and route sample, whether the chord from the robot to it is clear of the planner's map.
+    Sample 0 (the robot itself) is always clear. Worked in chunks of ``chunk`` ticks to bound memory.
+    """
+    poses = np.asarray(poses, np.float64).reshape(-1, 3)
+    routes = np.asarray(routes, np.float64).reshape(len(poses), -1, 2)
+    c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]  # (n, 1)
+    world = np.stack([poses[:, :1] + c * routes[..., 0] - s * routes[..., 1],
+                      poses[:, 1:2] + s * routes[..., 0] + c * routes[..., 1]], axis=-1)  # (n, K, 2) world frame
+    length = float(np.hypot(*routes[..., :2].reshape(-1, 2).T).max(initial=0.0))  # the longest chord
+    out = np.ones(routes.shape[:2], bool)
+    for a in range(0, len(poses), chunk):
+        out[a : a + chunk] = chords_clear(static_map, poses[a : a + chunk, :2], world[a : a + chunk], clearance_m,
+                                          max(length, CHORD_STEP_M))
+    return out
 
 
 def resample(line: np.ndarray, arclengths: np.ndarray) -> np.ndarray:

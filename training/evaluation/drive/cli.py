@@ -52,9 +52,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(rounded to the 50 ms physics step)")  # fmt: skip
     parser.add_argument("--camera-hz", type=float, default=10.0, help="camera rate: 20, 10, 5 or 4 (default: 10)")
     parser.add_argument("--lookahead-m", type=float, default=4.0, help="local goal distance along the route (default: 4)")
-    parser.add_argument("--goal-chord-margin", type=float, metavar="M", help="pull every driver's local goal back "
-                        "along the route to the farthest point whose straight line from the robot keeps its radius + "
-                        "M metres from the map's surfaces (default: off, the plain point along the route)")
+    parser.add_argument("--goal-chord-margin", metavar="M", default="model", help="pull every driver's local goal "
+                        "back along the route to the farthest point whose straight line from the robot keeps its "
+                        "radius + M metres from the map's surfaces; 'off': the plain point along the route; "
+                        "default 'model': each model gets the goal its contract says it was trained on "
+                        "(goal.chord_margin_m), the baselines the plain point")
     parser.add_argument("--pursuit-lookahead-m", type=float, default=1.5, help="pure pursuit's lookahead (default: 1.5)")
     parser.add_argument("--baselines", default="expert,pursuit", help="comma list of expert,pursuit or 'none'")
     parser.add_argument("--timeout-factor", type=float, default=3.0, help="a goal fails after this x the expert's time")
@@ -75,8 +77,14 @@ def _check(args: argparse.Namespace) -> list[str]:
         raise UserError(f"--seed must be >= 0, got {args.seed}")
     if args.camera_hz not in (20.0, 10.0, 5.0, 4.0):
         raise UserError(f"--camera-hz must be 20, 10, 5 or 4 (a divisor of the 20 Hz physics), got {args.camera_hz:g}")
-    if args.goal_chord_margin is not None and args.goal_chord_margin < 0:
-        raise UserError(f"--goal-chord-margin must be >= 0 (metres), got {args.goal_chord_margin}")
+    if args.goal_chord_margin not in ("model", "off"):
+        try:
+            margin = float(args.goal_chord_margin)
+        except ValueError:
+            margin = -1.0
+        if not margin >= 0:
+            raise UserError(f"--goal-chord-margin must be a number of metres >= 0, 'off' or 'model', "
+                            f"got {args.goal_chord_margin!r}")
     if args.latency_ms < 0 or args.lookahead_m <= 0 or args.pursuit_lookahead_m <= 0 or args.timeout_factor <= 0:
         raise UserError("--latency-ms >= 0 and --lookahead-m, --pursuit-lookahead-m, --timeout-factor > 0 are required")
     base = [] if args.baselines.strip() == "none" else [b.strip() for b in args.baselines.split(",") if b.strip()]
@@ -126,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     if args.blocked_turn:
         world = replace(world, blocked_turn=args.blocked_turn == "on")
     cfg = DriveConfig(seconds=seconds, camera_hz=args.camera_hz, latency_s=args.latency_ms / 1000.0,
-                      lookahead_m=args.lookahead_m, goal_chord_margin_m=args.goal_chord_margin,
+                      lookahead_m=args.lookahead_m,
                       timeout_factor=args.timeout_factor,
                       stop_on_collision=args.stop_on_collision, world=world)
     seeds = [world_seed(args.seed, i) for i in range(args.worlds)]
@@ -157,26 +165,32 @@ def run(args: argparse.Namespace) -> int:
     if "expert" in baselines:
         record("expert", expert_logs, ref_s, "privileged")
         notes["expert"] = "privileged: sees the world's state"
-    drivers: list[tuple[str, Any, str, Any]] = []  # (name, driver factory, via, child service)
+    drivers: list[tuple[str, Any, str, float | None]] = []  # (name, driver factory, via, its local goal's margin)
     if "pursuit" in baselines:
         name = f"pursuit-{args.pursuit_lookahead_m:g}m"
         notes[name] = "goal-only pure pursuit, no camera"
-        drivers.append((name, lambda n=name: PursuitDriver(name=n), "none", None))
+        drivers.append((name, lambda n=name: PursuitDriver(name=n), "none", chord_margin(args.goal_chord_margin, None)))
     labels = args.label or [model_label(m) for m in args.model]
     for label, model in zip(labels, args.model, strict=True):
         if Path(model).suffix == ".safetensors":
-            drivers.append((label, lambda m=model, lb=label: CheckpointDriver(m, name=lb), "inproc (torch)", None))
+            drivers.append((label, lambda m=model, lb=label: CheckpointDriver(m, name=lb), "inproc (torch)",
+                            chord_margin(args.goal_chord_margin, model)))
         else:
-            drivers.append((label, lambda m=model, lb=label: _served_driver(args, m, lb, out), args.via, None))
+            drivers.append((label, lambda m=model, lb=label: _served_driver(args, m, lb, out), args.via,
+                            chord_margin(args.goal_chord_margin, model)))
     gifs_left = args.gifs
-    for name, factory, via, _ in drivers:
+    margins: dict[str, float | None] = {}
+    for name, factory, via, margin in drivers:
+        margins[name] = margin
         t1 = time.perf_counter()
         driver = factory()
         try:
             logs = {}
             for i, s in enumerate(seeds):
                 want_gif = gifs_left > 0 and i == 0 and via != "none"
-                run_cfg = cfg if via != "none" else replace(cfg, lookahead_m=args.pursuit_lookahead_m)
+                run_cfg = replace(cfg, goal_chord_margin_m=margin)
+                if via == "none":
+                    run_cfg = replace(run_cfg, lookahead_m=args.pursuit_lookahead_m)
                 if want_gif:
                     run_cfg = replace(run_cfg, record_frames=True)
                 logs[s] = drive(s, driver, refs[s], run_cfg)
@@ -192,12 +206,14 @@ def run(args: argparse.Namespace) -> int:
             driver.close()
         wall = time.perf_counter() - t1
         record(name, logs, wall, via)
+        results[name]["goal_chord_margin_m"] = margin
         log.info("%s: %d worlds x %.0f s in %.0f s wall", name, len(seeds), seconds, wall)
     summary = {
         "config": {"worlds": args.worlds, "seed": args.seed, "world_seeds": seeds, "world": args.world,
                    "blocked_turn": world.blocked_turn, "minutes": args.minutes,
                    "via": args.via, "latency_ms": args.latency_ms, "camera_hz": args.camera_hz,
-                   "lookahead_m": args.lookahead_m, "goal_chord_margin_m": args.goal_chord_margin,
+                   "lookahead_m": args.lookahead_m, "goal_chord_margin": args.goal_chord_margin,
+                   "goal_chord_margin_m": margins,
                    "pursuit_lookahead_m": args.pursuit_lookahead_m,
                    "timeout_factor": args.timeout_factor, "stop_on_collision": args.stop_on_collision,
                    "models": dict(zip(labels, args.model, strict=True))},
@@ -207,8 +223,7 @@ def run(args: argparse.Namespace) -> int:
     md = ("# Closed-loop driving (`vanp-eval drive`)\n\n"
           f"{args.worlds} held-out {args.world} worlds (seed {args.seed}) x {args.minutes:g} simulated min, via {args.via}, "
           f"latency {args.latency_ms:g} ms, camera {args.camera_hz:g} Hz, local goal {args.lookahead_m:g} m ahead"
-          + ("" if args.goal_chord_margin is None else f" (pulled back to a chord clear of the map by "
-             f"{args.goal_chord_margin:g} m)") + ". Mean [95 % CI] over worlds.\n\n"
+          + _margin_note(margins) + ". Mean [95 % CI] over worlds.\n\n"
           + markdown_table({k: v["aggregate"] for k, v in results.items()}, notes)
           + _contact_section(contact_table({k: v["aggregate"] for k, v in results.items()}))
           + "\n" + "\n".join(f"- {k}: {v['wall_s']} s wall ({v['via']})" for k, v in results.items()) + "\n")  # fmt: skip
@@ -217,6 +232,32 @@ def run(args: argparse.Namespace) -> int:
     print(md)
     print(f"wrote {out / 'drive.json'}, {out / 'drive.md'}")
     return 0
+
+
+def chord_margin(flag: str, model: str | None) -> float | None:
+    """The local goal's chord margin for one driver: the flag's number, None for 'off', and for 'model' the
+    margin a model's contract says it was trained with (``goal.chord_margin_m``; None for a baseline)."""
+    if flag == "off":
+        return None
+    if flag != "model":
+        return float(flag)
+    if model is None:
+        return None
+    if Path(model).suffix == ".safetensors":
+        from training.checkpoint import load_checkpoint
+        from training.policy_checkpoint import POLICY_KIND
+
+        return load_checkpoint(model, kind=POLICY_KIND).contract_obj().goal.chord_margin_m
+    from training.evaluation.drive.transports import read_contract
+
+    return read_contract(model).goal.chord_margin_m
+
+
+def _margin_note(margins: dict[str, float | None]) -> str:
+    pulled = {k: v for k, v in margins.items() if v is not None}
+    if not pulled:
+        return ""
+    return " (pulled back to a chord clear of the map: " + ", ".join(f"{k} {v:g} m" for k, v in pulled.items()) + ")"
 
 
 def _contact_section(table: str) -> str:

@@ -10,7 +10,8 @@ as it is). The run is written like an expert run (``training.world.synth.write_r
 windows pair the policy's states with the expert's corrections.
 
 The policy sees what it sees at serving time: the camera frame at each 4 Hz tick and the planner's local
-goal towards the expert's current far goal (``training.world.local_goal``); until its window of τP
+goal towards the expert's current far goal (``training.world.local_goal``) — pulled back to a clear chord
+when the policy's contract says it was trained so (``goal.chord_margin_m``); until its window of τP
 frames is full the expert drives.
 """
 
@@ -26,7 +27,7 @@ import numpy as np
 from training.evaluation.drive.drivers import Driver, Frame, encode_jpeg
 from training.world.env import World
 from training.world.expert import Expert
-from training.world.local_goal import ROUTE_STEP_M, polar_plan_goal, resample, route_planner
+from training.world.local_goal import ROUTE_STEP_M, polar_plan_goal, resample, robot_polar, route_planner
 from training.world.robot import LOG_HZ
 from training.world.run import PLAN_LOOKAHEAD_M, ROUTE_MAX_M, RunResult, _to_robot
 from training.world.scene import WorldConfig
@@ -38,8 +39,11 @@ DAGGER_THREADS = 2
 
 
 def dagger_run(seed: int, ticks: int, driver: Driver, beta: float, *, lookahead_m: float = 4.0,
-               config: WorldConfig | None = None) -> tuple[RunResult, dict[str, Any]]:
-    """One world driven by the policy/expert mixture; returns the run (labels in ``cmd``) and its stats."""
+               config: WorldConfig | None = None, chord_margin_m: float | None = None) -> tuple[RunResult, dict[str, Any]]:
+    """One world driven by the policy/expert mixture; returns the run (labels in ``cmd``) and its stats.
+
+    ``chord_margin_m``: the policy's local goal is the line-of-sight point (``RoutePlanner.visible_point``).
+    """
     if not 0.0 <= beta <= 1.0:
         raise ValueError(f"beta must be in [0, 1], got {beta}")
     world = World(config)
@@ -62,7 +66,11 @@ def dagger_run(seed: int, ticks: int, driver: Driver, beta: float, *, lookahead_
         label = expert.act()  # the expert's command in this very state (also keeps its goal bookkeeping)
         far.append(expert.goal.copy())
         routes.append(resample(planner.polyline(gt[-1][:2], expert.goal), arclengths))
-        goal = polar_plan_goal(world, world.gt_pose, expert.goal, lookahead_m)
+        if chord_margin_m is None:
+            goal = polar_plan_goal(world, world.gt_pose, expert.goal, lookahead_m)
+        else:
+            goal = robot_polar(world.gt_pose, planner.visible_point(world.gt_pose[:2], expert.goal, lookahead_m,
+                                                                    chord_margin_m))
         plan = driver.frame(Frame(t=k / LOG_HZ, jpeg=encode_jpeg(rgb) if driver.vision else None, slot=k, goal=goal))
         use_expert = plan is None or coin.random() < beta
         cmd = label if use_expert else plan.command_at(0.0)
@@ -105,7 +113,8 @@ def synthesize_dagger(out: Path, policy: str, *, beta: float, worlds: int, ticks
     totals = {"collisions": 0, "goals_reached": 0, "goals_failed": 0}
     try:
         for i in range(worlds):
-            run, stats = dagger_run(world_seed(seed, i), ticks, driver, beta, lookahead_m=lookahead_m)
+            run, stats = dagger_run(world_seed(seed, i), ticks, driver, beta, lookahead_m=lookahead_m,
+                                    chord_margin_m=trained_chord_margin(driver))
             rec, _ = write_run(out, i, run)
             records.append(rec)
             policy_ticks += stats["policy_ticks"]
@@ -118,10 +127,17 @@ def synthesize_dagger(out: Path, policy: str, *, beta: float, worlds: int, ticks
         driver.close()
     manifest = dataset_manifest(records, seed=seed, worlds=worlds, ticks=ticks, extra={
         "expert": totals, "labels": "Expert.act in each state the policy/expert mixture visited",
-        "dagger": {"policy": str(policy), "beta": beta, "policy_ticks": policy_ticks, "lookahead_m": lookahead_m},
+        "dagger": {"policy": str(policy), "beta": beta, "policy_ticks": policy_ticks, "lookahead_m": lookahead_m,
+                   "chord_margin_m": trained_chord_margin(driver)},
         "seconds": round(time.perf_counter() - t0, 1)})  # fmt: skip
     write_manifest(out, manifest, make_splits(manifest.trajectories, seed=seed))
     return manifest
+
+
+def trained_chord_margin(driver: Driver) -> float | None:
+    """The chord margin of the local goal a policy driver's model was trained on (its contract; None: plain)."""
+    contract = getattr(driver, "contract", None)
+    return None if contract is None else contract.goal.chord_margin_m
 
 
 def policy_driver(policy: str) -> Driver:
@@ -167,7 +183,8 @@ def aggregate_dagger(base: Path, out: Path, policy: str, *, beta: float, worlds:
     new, policy_ticks = [], 0
     try:
         for i in range(worlds):
-            run, stats = dagger_run(world_seed(seed, i), ticks, driver, beta, lookahead_m=lookahead_m)
+            run, stats = dagger_run(world_seed(seed, i), ticks, driver, beta, lookahead_m=lookahead_m,
+                                    chord_margin_m=trained_chord_margin(driver))
             rec, _ = write_run(tmp / "_new", i, run)
             # write_run names it world<i>: move it under a round-specific id so it never collides with the base's.
             rec.id = rec.group = f"{tag}-{rec.id}"
@@ -180,7 +197,8 @@ def aggregate_dagger(base: Path, out: Path, policy: str, *, beta: float, worlds:
     manifest = ds.manifest
     rounds = list(manifest.provenance.get("dagger_rounds", []))
     rounds.append({"tag": tag, "policy": str(policy), "beta": beta, "worlds": worlds, "ticks": ticks, "seed": seed,
-                   "policy_ticks": policy_ticks, "seconds": round(time.perf_counter() - t0, 1)})
+                   "policy_ticks": policy_ticks, "chord_margin_m": trained_chord_margin(driver),
+                   "seconds": round(time.perf_counter() - t0, 1)})
     manifest.provenance = {**manifest.provenance, "dagger_rounds": rounds}
     manifest.trajectories = [*manifest.trajectories, *new]
     splits = {**ds.splits, "train": [*ds.splits["train"], *[r.id for r in new]]}
