@@ -99,7 +99,8 @@ QUICK = Plan(
 # its meaning across renames.
 _ADDED_KEYS = {
     "pretext": {"run.runs_dir": "runs", "loss.range_weight": 0.0},
-    "downstream": {"run.dir": None, "model.modes": 1, "optim.step_halflife": None, "data.goal_chord_margin_m": None},
+    "downstream": {"run.dir": None, "model.modes": 1, "optim.step_halflife": None, "data.goal_chord_margin_m": None,
+                   "data.augment_shift_px": 0, "data.augment_color": 0.0},
 }
 
 

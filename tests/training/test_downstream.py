@@ -294,10 +294,14 @@ def test_cli_trains_and_prints_the_checkpoint(data_dir: Path, tmp_path: Path, ca
         ("optim.select=median", "optim.select"),
         ("optim.step_halflife=0", "optim.step_halflife"),
         ("optim.step_halflife=-2", "optim.step_halflife"),
+        ("data.augment_shift_px=-1", "data.augment_shift_px"),
+        ("data.augment_color=1.5", "data.augment_color"),
+        ("data.augment_shift_px=4", "optim.cache_embeddings=false"),  # frozen, cached: the augmented frames are never seen
+        ("data.augment_color=0.2 model.kind=goal-only", "image policy"),
     ],
 )
 def test_unknown_modes_exit_2_with_one_line(data_dir: Path, tmp_path: Path, capsys, override: str, needle: str) -> None:
-    rc = train_cli(["downstream", f"data.root={data_dir}", f"run.runs_dir={tmp_path}", *TINY, override])
+    rc = train_cli(["downstream", f"data.root={data_dir}", f"run.runs_dir={tmp_path}", *TINY, *override.split()])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and needle in err, err
 
@@ -483,3 +487,54 @@ def test_the_halflife_reaches_training_and_its_absence_changes_nothing(data_dir:
     assert plain.keys() == near.keys() == null.keys()
     assert all(torch.equal(plain[k], null[k]) for k in plain)
     assert any(not torch.equal(plain[k], near[k]) for k in plain)
+
+
+# --------------------------------------------------------------------------------------------
+# Training-only augmentation (data.augment_shift_px, data.augment_color)
+# --------------------------------------------------------------------------------------------
+
+
+def test_augmentation_shifts_and_jitters_each_window_as_one() -> None:
+    """Every frame of a window gets the same shift and the same jitter (the motion between them is kept); windows
+    differ; the draws are a function of the generator's seed; values stay in [0, 1]."""
+    from training.downstream.augment import augment_frames, step_generator
+
+    g = torch.Generator().manual_seed(0)
+    base = torch.rand(5, 1, 3, 20, 24, generator=g)
+    x = base.expand(5, 3, 3, 20, 24).clone()  # three identical frames per window
+    x[:, 1] = torch.roll(base[:, 0], 1, dims=-1)  # frame 1: the scene one pixel to the right
+    out = augment_frames(x, 3, 0.0, step_generator(7, 11))
+    assert out.shape == x.shape
+    for i in range(5):  # frame 1 is still frame 0 moved by one pixel, away from the replicated edges
+        torch.testing.assert_close(out[i, 1, :, 4:-4, 5:-4], out[i, 0, :, 4:-4, 4:-5])
+        torch.testing.assert_close(out[i, 2], out[i, 0])
+    found = []
+    for i in range(5):  # each window is its input translated by an offset in [-3, 3]^2
+        hits = [(dy, dx) for dy in range(-3, 4) for dx in range(-3, 4)
+                if torch.equal(out[i, 0, :, 3:-3, 3:-3], base[i, 0, :, 3 + dy : 17 + dy, 3 + dx : 21 + dx])]
+        assert len(hits) == 1
+        found.append(hits[0])
+    assert len(set(found)) > 1  # not one offset for the whole batch
+    torch.testing.assert_close(augment_frames(x, 3, 0.0, step_generator(7, 11)), out)  # same seed, same draws
+    assert not torch.equal(augment_frames(x, 3, 0.0, step_generator(7, 12)), out)
+    jit = augment_frames(x, 0, 0.4, step_generator(7, 11))
+    assert jit.min() >= 0 and jit.max() <= 1 and not torch.equal(jit, x)
+    assert torch.allclose(jit[:, 2], jit[:, 0])  # identical frames of a window stay identical: one jitter each
+    assert torch.equal(augment_frames(x, 0, 0.0, step_generator(7, 11)), x)  # off: the frames as they are
+
+
+def test_augmented_finetuning_trains_reproducibly_and_differs_from_plain(data_dir: Path, tmp_path: Path) -> None:
+    """A finetuning run with augmentation is the same run twice (draws seeded by run seed and step) and a different
+    one from the run without (the encoder saw other pixels)."""
+    from training.downstream.loop import train_downstream
+
+    def weights(name: str, *extra: str) -> dict[str, torch.Tensor]:
+        cfg = tiny_cfg(data_dir, tmp_path, "model.mode=finetune", "optim.epochs=1", "optim.max_steps=3",
+                       f"run.name={name}", *extra)
+        train_downstream(cfg)
+        return load_policy(tmp_path / name / "checkpoints" / "policy.safetensors")[0].state_dict()
+
+    aug = ("data.augment_shift_px=2", "data.augment_color=0.2")
+    a, b, plain = weights("a", *aug), weights("b", *aug), weights("plain")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], plain[k]) for k in a if k.startswith("frame_encoder."))

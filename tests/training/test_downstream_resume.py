@@ -29,8 +29,10 @@ def _weights(run: Path) -> dict[str, torch.Tensor]:
 
 
 @pytest.mark.parametrize("arm", [["model.init=random", "model.mode=frozen", "model.encoder.dropout=0.2"],
-                                 ["model.init=random", "model.mode=finetune", "model.encoder.dropout=0.2"]],
-                         ids=["frozen-cached", "finetune-pixels"])  # fmt: skip
+                                 ["model.init=random", "model.mode=finetune", "model.encoder.dropout=0.2"],
+                                 ["model.init=random", "model.mode=finetune", "data.augment_shift_px=3",
+                                  "data.augment_color=0.3"]],
+                         ids=["frozen-cached", "finetune-pixels", "finetune-augmented"])  # fmt: skip
 def test_resume_after_a_kill_is_bit_identical(data_dir: Path, tmp_path: Path, monkeypatch, arm: list[str]) -> None:  # noqa: F811
     common = [*arm, "optim.epochs=3", "run.seed=4"]
     whole = _run(data_dir, tmp_path, "whole", *common)

@@ -39,6 +39,11 @@ class DataConfig(base.DataConfig):
     # planner: pull the point back to the farthest route sample whose straight chord keeps the robot's radius plus
     # this margin (m) from the planner's map — the line-of-sight goal (built-in-world datasets); null: the plain point.
     goal_chord_margin_m: float | None = None
+    # Training-only image augmentation per window (training.downstream.augment): a random shift of up to this many
+    # pixels, and brightness/contrast factors in [1 - c, 1 + c]; 0 = off (the paper). Needs the encoder to see the
+    # frames each step (finetune, or frozen with optim.cache_embeddings=false).
+    augment_shift_px: int = 0
+    augment_color: float = 0.0
     cache_dir: str | None = None  # frame-cache directory; None = <dataset>/.cache
 
     def __post_init__(self) -> None:
@@ -51,6 +56,9 @@ class DataConfig(base.DataConfig):
         if not (0 < lo <= self.goal_send_m <= hi):
             raise ConfigError(f"data.goal_send_m ({self.goal_send_m}) must lie in data.goal_lookahead_m "
                               f"{list(self.goal_lookahead_m)} with 0 < low")
+        if self.augment_shift_px < 0 or not 0.0 <= self.augment_color < 1.0:
+            raise ConfigError(f"data.augment_shift_px must be >= 0 (pixels) and data.augment_color in [0, 1), got "
+                              f"{self.augment_shift_px} and {self.augment_color}")
         if self.goal_chord_margin_m is not None:
             if not self.goal_chord_margin_m >= 0:
                 raise ConfigError(f"data.goal_chord_margin_m must be >= 0 (metres) or null, got {self.goal_chord_margin_m}")
@@ -196,6 +204,13 @@ class DownstreamConfig:
             raise ConfigError(
                 f"data.goal_horizon {list(self.data.goal_horizon)} must not exceed data.n_future ({self.data.n_future})"
             )
+        augmenting = self.data.augment_shift_px > 0 or self.data.augment_color > 0
+        if augmenting and not self.model.uses_images:
+            raise ConfigError(f"data.augment_shift_px / data.augment_color need an image policy, not model.kind="
+                              f"{self.model.kind}")
+        if augmenting and self.model.mode == "frozen" and self.optim.cache_embeddings:
+            raise ConfigError("data.augment_shift_px / data.augment_color with model.mode=frozen need "
+                              "optim.cache_embeddings=false (cached embeddings are of the frames as they are)")
 
     @property
     def epochs(self) -> int:

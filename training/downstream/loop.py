@@ -18,11 +18,13 @@ The goal-only and mean-trajectory baselines go through the same function (``mode
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -42,6 +44,7 @@ from training.dataset.format import Dataset, manifest_sha256
 from training.dataset.loader import make_loader
 from training.dataset.windows import FrameCache, WindowConfig, WindowIndex
 from training.device import resolve_device
+from training.downstream.augment import augment_frames, step_generator
 from training.downstream.baselines import constant_policy, mean_trajectory
 from training.downstream.config import DownstreamConfig
 from training.errors import ConfigError, UserError
@@ -269,11 +272,13 @@ def training_step(
     embeddings: torch.Tensor | None = None,
     device: torch.device | str = "cpu",
     step_weights: torch.Tensor | None = None,
+    augment: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> float:
     """One MSE step on a loader batch; frames are the last ``tau_p`` of the window.
 
     With ``embeddings`` (frozen p_φ) the batch's frames are looked up by global index instead of encoded.
     ``step_weights`` (τF,): each future step's weight in the loss (``optim.step_halflife``; None: uniform).
+    ``augment``: applied to the (B, τP, 3, H, W) [0, 1] frames before they are encoded (``training.downstream.augment``).
     """
     goal = batch["goal"].to(device)
     target = batch["actions"].to(device)  # (B, τF, 2) normalized
@@ -285,6 +290,8 @@ def training_step(
     else:
         frames = batch["frames"][:, -tau_p:].to(device)  # (B, τP, H, W, 3) uint8
         x = frames.permute(0, 1, 4, 2, 3).float() / 255.0  # (B, τP, 3, H, W) in [0, 1]
+        if augment is not None:
+            x = augment(x)
         emb = model.embed_float(x)  # (B, τP, E)
     if model.cfg.modes == 1:
         loss = step_weighted_mse(model.decode(emb, goal), target, step_weights)  # (B, τF, 2) vs (B, τF, 2)
@@ -498,7 +505,12 @@ def train_downstream(cfg: DownstreamConfig) -> Path:
             losses = pos.epoch_losses
             light = embeddings is not None or not model.use_images
             for batch in epoch_batches(loader, train_idx, cfg.run.seed, light, pos.step_in_epoch):
-                loss = training_step(model, batch, tau_p, opt, cfg.optim.grad_clip, embeddings, device, step_weights)
+                aug = None
+                if cfg.data.augment_shift_px > 0 or cfg.data.augment_color > 0:
+                    aug = functools.partial(augment_frames, shift_px=cfg.data.augment_shift_px,
+                                            color=cfg.data.augment_color, generator=step_generator(cfg.run.seed, step))
+                loss = training_step(model, batch, tau_p, opt, cfg.optim.grad_clip, embeddings, device, step_weights,
+                                     aug)
                 sched.step()
                 losses.append(loss)
                 step += 1
