@@ -406,6 +406,8 @@ def write_build_record(rec: Recipe, dagger: list[dict[str, Any]]) -> Path:
 
     The command names a DAgger flag only where it differs from the plan's default, so the plain
     ``vanp-train default-model --out artifacts/default`` is the command of the committed default model.
+    A record that differs from the one already there only in the git revision is not rewritten: a call that
+    found every stage up to date built nothing, and the revision says which code built the artifact.
     """
     from training.checkpoint import git_revision
 
@@ -427,6 +429,13 @@ def write_build_record(rec: Recipe, dagger: list[dict[str, Any]]) -> Path:
               "dagger": [{k: v for k, v in d.items() if k in ("round", "beta", "worlds")} for d in dagger],
               "git": git_revision()}
     path = rec.out / BUILD_FILE
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, ValueError):
+            old = None
+        if isinstance(old, dict) and {**old, "git": record["git"]} == json.loads(json.dumps(record)):
+            return path
     atomic_write_json(path, record)
     return path
 

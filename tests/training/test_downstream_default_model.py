@@ -107,6 +107,23 @@ def test_default_model_recipe_digests_cover_the_dagger_rounds(tmp_path: Path) ->
     assert command(dagger_rounds=1, dagger_worlds=7).endswith("--dagger-worlds 7")
 
 
+def test_build_record_keeps_the_revision_that_built_the_artifact(tmp_path: Path, monkeypatch) -> None:
+    """A call that finds every stage up to date rewrites nothing: ``build.json`` keeps the git revision of the code
+    that built the artifact. A changed recipe is a new record, with the new revision."""
+    import training.checkpoint
+    from training.default_model import recipe, write_build_record
+
+    out = tmp_path / "default"
+    out.mkdir()
+    monkeypatch.setattr(training.checkpoint, "git_revision", lambda: "aaaa")
+    path = write_build_record(recipe(out), [])
+    first = path.read_bytes()
+    monkeypatch.setattr(training.checkpoint, "git_revision", lambda: "bbbb")
+    assert write_build_record(recipe(out), []).read_bytes() == first  # nothing rebuilt: the old revision stays
+    changed = json.loads(write_build_record(recipe(out, downstream_set=["optim.epochs=3"]), []).read_text())
+    assert changed["git"] == "bbbb" and changed["command"].endswith("--downstream-set optim.epochs=3")
+
+
 def test_default_model_config_overrides_reach_their_stages_digests_and_command(tmp_path: Path, capsys) -> None:
     """``--pretext-set`` / ``--downstream-set`` (recipe experiments) land in the stage configs after the plan's
     overrides, rebuild what they touch (and only that), and are written into ``build.json``'s command."""
