@@ -524,14 +524,13 @@ def test_augmentation_shifts_and_jitters_each_window_as_one() -> None:
 
 
 def test_augmented_finetuning_trains_reproducibly_and_differs_from_plain(data_dir: Path, tmp_path: Path) -> None:
-    """A finetuning run with augmentation is the same run twice (draws seeded by run seed and step) and a different
-    one from the run without (the encoder saw other pixels)."""
-    from training.downstream.loop import train_downstream
+    """A finetuning run with augmentation, as a user starts it (``vanp-train downstream ... data.augment_*``), is the
+    same run twice (draws seeded by run seed and step) and a different one from the run without (the encoder saw
+    other pixels)."""
 
     def weights(name: str, *extra: str) -> dict[str, torch.Tensor]:
-        cfg = tiny_cfg(data_dir, tmp_path, "model.mode=finetune", "optim.epochs=1", "optim.max_steps=3",
-                       f"run.name={name}", *extra)
-        train_downstream(cfg)
+        assert train_cli(["downstream", f"data.root={data_dir}", f"run.runs_dir={tmp_path}", *TINY, "model.mode=finetune",
+                          "optim.epochs=1", "optim.max_steps=3", f"run.name={name}", *extra]) == 0
         return load_policy(tmp_path / name / "checkpoints" / "policy.safetensors")[0].state_dict()
 
     aug = ("data.augment_shift_px=2", "data.augment_color=0.2")

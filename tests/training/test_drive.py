@@ -320,7 +320,6 @@ def test_cli_goal_chord_margin_reaches_the_drivers_and_is_recorded(tmp_path: Pat
     (plain, plain_md), (chord, chord_md) = reports[None], reports["0.1"]
     assert plain["config"]["goal_chord_margin_m"] == {"pursuit-4m": None}  # default 'model': a baseline's is plain
     assert chord["config"]["goal_chord_margin_m"] == {"pursuit-4m": 0.1}
-    assert chord["drivers"]["pursuit-4m"]["goal_chord_margin_m"] == 0.1
     assert "pulled back to a chord clear of the map: pursuit-4m 0.1 m" in chord_md and "pulled back" not in plain_md
     assert plain["drivers"]["pursuit-4m"]["goals"] != chord["drivers"]["pursuit-4m"]["goals"]
     assert "What the drivers touched" in plain_md  # pursuit at 4 m grazes this world's obstacles
@@ -339,6 +338,9 @@ def test_cli_end_to_end_inproc(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert set(report["drivers"]) == {"expert", "pursuit-1.5m", "tiny"}
     assert report["drivers"]["expert"]["aggregate"]["worlds"] == 1
     assert report["config"]["world"] == "default" and report["config"]["blocked_turn"] is True
+    # The committed artifact's contract names no chord margin: under the default 'model', the plain point for all.
+    assert report["config"]["goal_chord_margin"] == "model"
+    assert report["config"]["goal_chord_margin_m"] == {"pursuit-1.5m": None, "tiny": None}
     assert (out / "tiny" / "world900000.png").is_file() and (out / "tiny" / "world900000.gif").is_file()
     assert (out / "expert" / "world900000.png").is_file()
     assert "| expert" in (out / "drive.md").read_text()

@@ -206,7 +206,6 @@ def run(args: argparse.Namespace) -> int:
             driver.close()
         wall = time.perf_counter() - t1
         record(name, logs, wall, via)
-        results[name]["goal_chord_margin_m"] = margin
         log.info("%s: %d worlds x %.0f s in %.0f s wall", name, len(seeds), seconds, wall)
     summary = {
         "config": {"worlds": args.worlds, "seed": args.seed, "world_seeds": seeds, "world": args.world,

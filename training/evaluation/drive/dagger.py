@@ -27,7 +27,8 @@ import numpy as np
 from training.evaluation.drive.drivers import Driver, Frame, encode_jpeg
 from training.world.env import World
 from training.world.expert import Expert
-from training.world.local_goal import ROUTE_STEP_M, polar_plan_goal, resample, robot_polar, route_planner
+from training.evaluation.drive.goals import planner_local_goal
+from training.world.local_goal import ROUTE_STEP_M, resample, route_planner
 from training.world.robot import LOG_HZ
 from training.world.run import PLAN_LOOKAHEAD_M, ROUTE_MAX_M, RunResult, _to_robot
 from training.world.scene import WorldConfig
@@ -55,6 +56,7 @@ def dagger_run(seed: int, ticks: int, driver: Driver, beta: float, *, lookahead_
     # The planner's route per tick, logged as run_world logs it: the `planner` goal the policy trains on is
     # read off it (a run without it cannot be trained on with data.goal=planner).
     planner = route_planner(world)
+    local_goal = planner_local_goal(world, lookahead_m, chord_margin_m)  # what the drive harness hands a model
     arclengths = np.arange(int(round(ROUTE_MAX_M / ROUTE_STEP_M)) + 1) * ROUTE_STEP_M
     odom, labels, executed, gt, frames, far, routes = [], [], [], [], [], [], []
     by_policy = 0
@@ -66,11 +68,7 @@ def dagger_run(seed: int, ticks: int, driver: Driver, beta: float, *, lookahead_
         label = expert.act()  # the expert's command in this very state (also keeps its goal bookkeeping)
         far.append(expert.goal.copy())
         routes.append(resample(planner.polyline(gt[-1][:2], expert.goal), arclengths))
-        if chord_margin_m is None:
-            goal = polar_plan_goal(world, world.gt_pose, expert.goal, lookahead_m)
-        else:
-            goal = robot_polar(world.gt_pose, planner.visible_point(world.gt_pose[:2], expert.goal, lookahead_m,
-                                                                    chord_margin_m))
+        goal = local_goal(world.gt_pose, expert.goal)
         plan = driver.frame(Frame(t=k / LOG_HZ, jpeg=encode_jpeg(rgb) if driver.vision else None, slot=k, goal=goal))
         use_expert = plan is None or coin.random() < beta
         cmd = label if use_expert else plan.command_at(0.0)
@@ -108,13 +106,14 @@ def synthesize_dagger(out: Path, policy: str, *, beta: float, worlds: int, ticks
         raise UserError(f"--out {out}: exists and is not empty")
     out.mkdir(parents=True, exist_ok=True)
     driver = policy_driver(policy)
+    margin = trained_chord_margin(driver)
     t0 = time.perf_counter()
     records, policy_ticks = [], 0
     totals = {"collisions": 0, "goals_reached": 0, "goals_failed": 0}
     try:
         for i in range(worlds):
             run, stats = dagger_run(world_seed(seed, i), ticks, driver, beta, lookahead_m=lookahead_m,
-                                    chord_margin_m=trained_chord_margin(driver))
+                                    chord_margin_m=margin)
             rec, _ = write_run(out, i, run)
             records.append(rec)
             policy_ticks += stats["policy_ticks"]
@@ -128,7 +127,7 @@ def synthesize_dagger(out: Path, policy: str, *, beta: float, worlds: int, ticks
     manifest = dataset_manifest(records, seed=seed, worlds=worlds, ticks=ticks, extra={
         "expert": totals, "labels": "Expert.act in each state the policy/expert mixture visited",
         "dagger": {"policy": str(policy), "beta": beta, "policy_ticks": policy_ticks, "lookahead_m": lookahead_m,
-                   "chord_margin_m": trained_chord_margin(driver)},
+                   "chord_margin_m": margin},
         "seconds": round(time.perf_counter() - t0, 1)})  # fmt: skip
     write_manifest(out, manifest, make_splits(manifest.trajectories, seed=seed))
     return manifest
@@ -179,12 +178,13 @@ def aggregate_dagger(base: Path, out: Path, policy: str, *, beta: float, worlds:
     ds = Dataset.open(base)
     (tmp / "_new").mkdir()
     driver = policy_driver(policy)
+    margin = trained_chord_margin(driver)
     t0 = time.perf_counter()
     new, policy_ticks = [], 0
     try:
         for i in range(worlds):
             run, stats = dagger_run(world_seed(seed, i), ticks, driver, beta, lookahead_m=lookahead_m,
-                                    chord_margin_m=trained_chord_margin(driver))
+                                    chord_margin_m=margin)
             rec, _ = write_run(tmp / "_new", i, run)
             # write_run names it world<i>: move it under a round-specific id so it never collides with the base's.
             rec.id = rec.group = f"{tag}-{rec.id}"
@@ -197,7 +197,7 @@ def aggregate_dagger(base: Path, out: Path, policy: str, *, beta: float, worlds:
     manifest = ds.manifest
     rounds = list(manifest.provenance.get("dagger_rounds", []))
     rounds.append({"tag": tag, "policy": str(policy), "beta": beta, "worlds": worlds, "ticks": ticks, "seed": seed,
-                   "policy_ticks": policy_ticks, "chord_margin_m": trained_chord_margin(driver),
+                   "policy_ticks": policy_ticks, "chord_margin_m": margin,
                    "seconds": round(time.perf_counter() - t0, 1)})
     manifest.provenance = {**manifest.provenance, "dagger_rounds": rounds}
     manifest.trajectories = [*manifest.trajectories, *new]
