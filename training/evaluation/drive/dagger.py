@@ -25,9 +25,9 @@ from typing import Any
 import numpy as np
 
 from training.evaluation.drive.drivers import Driver, Frame, encode_jpeg
+from training.evaluation.drive.goals import planner_local_goal
 from training.world.env import World
 from training.world.expert import Expert
-from training.evaluation.drive.goals import planner_local_goal
 from training.world.local_goal import ROUTE_STEP_M, resample, route_planner
 from training.world.robot import LOG_HZ
 from training.world.run import PLAN_LOOKAHEAD_M, ROUTE_MAX_M, RunResult, _to_robot
