@@ -7,6 +7,7 @@ world does not matter, only that every path gives it the same inputs and carries
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 from pathlib import Path
 
@@ -33,6 +34,7 @@ from training.evaluation.drive.goals import (  # noqa: E402
 )  # fmt: skip
 from training.evaluation.drive.harness import DriveConfig, SlotSampler, drive, reference_log  # noqa: E402
 from training.evaluation.drive.metrics import aggregate, contact_table, mean_ci, world_metrics  # noqa: E402
+from training.evaluation.privileged import N_PEDS, N_RAYS, PED_FIELDS  # noqa: E402
 from training.world.env import World  # noqa: E402
 from training.world.robot import RobotLimits  # noqa: E402
 from training.world.scene import WorldConfig  # noqa: E402
@@ -562,3 +564,83 @@ def test_checkpoint_driver_answers_with_its_own_thread_count(tiny_policy_checkpo
         torch.set_num_threads(before)
     assert seen == [1, 1]  # one answer per pass, each computed with the driver's 1 thread
     np.testing.assert_array_equal(answers[0], answers[1])
+
+
+# ---- the privileged MLP in closed loop: the recipe's reach when seeing is solved ---------------------
+
+
+@pytest.fixture(scope="module")
+def privileged_mlp(three_worlds: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny ``vanp-eval privileged`` run on the three-world dataset -> its ``privileged-mlp.safetensors``."""
+    from training.cli import evaluate as eval_cli
+
+    out = tmp_path_factory.mktemp("privileged") / "p"
+    assert eval_cli(["privileged", "--data", str(three_worlds), "--test", str(three_worlds), "--test-split", "all",
+                     "--out", str(out), "--set", "optim.epochs=2", "--set", "optim.batch_size=4",
+                     "--set", "model.head_hidden=16", "--set", "model.goal_dim=8", "--hidden", "16",
+                     "--n-boot", "50"]) == 0  # fmt: skip
+    return out / "privileged-mlp.safetensors"
+
+
+def test_slot_inputs_lay_out_a_closed_loop_instant_as_training_windows_do() -> None:
+    from training.evaluation.privileged import Privileged, slot_inputs, window_inputs
+
+    rng = np.random.default_rng(3)
+    n, tau_p = 12, 6
+    priv = Privileged(rng.normal(size=(n, 2)), rng.uniform(0, 5, (n, N_RAYS)), rng.normal(size=(n, N_PEDS * PED_FIELDS)),
+                      np.ones(n, bool))  # fmt: skip
+    goal = np.array([[4.2, -0.3]], np.float32)
+    k = 9
+    want = window_inputs(priv, np.array([k]), goal, tau_p)
+    got = slot_inputs(goal[0], priv.vel[k - tau_p + 1 : k + 1], priv.rays[k], priv.peds[k])
+    np.testing.assert_array_equal(got, want)
+
+
+def test_privileged_driver_sees_an_unmapped_obstacle_the_planner_map_lacks(privileged_mlp: Path) -> None:
+    """The harness hands a privileged driver the live world's state: its rays end on the box the planner's map
+    lacks, its velocities are the robot's true ones, and it answers once it has τP of them."""
+    from training.evaluation.drive.drivers import PrivilegedDriver
+
+    class Recording(PrivilegedDriver):
+        def __init__(self, path: Path) -> None:
+            super().__init__(path)
+            self.views: list = []
+
+        def frame(self, frame: Frame) -> Plan | None:
+            if frame.slot is not None:
+                self.views.append(frame.view)
+            return super().frame(frame)
+
+    seed = next(s for s in range(SEED, SEED + 50) if _room(s))
+    pose = start_pose(seed)
+    scenario = unmapped_wall(3.5)
+    ref = expert_reference(seed, 20.0, EMPTY, scenario=scenario, first_goal=ahead(pose, 7.0))
+    driver = Recording(privileged_mlp)
+    log = drive(seed, driver, ref, DriveConfig(seconds=3.0, world=EMPTY), scenario=scenario)
+    first = driver.views[0]
+    mid = first.rays[N_RAYS // 2 - 1 : N_RAYS // 2 + 1]  # the two rays either side of the heading
+    assert np.all(np.abs(mid * np.cos(np.radians(3.0)) - 3.25) < 0.05)  # the box's near face, 3.5 - 0.25 m ahead
+    assert np.allclose(first.vel, 0.0)  # at rest before the first answer
+    assert len(log.commands) == len(driver.views) - driver.tau_p + 1  # answers once τP velocities are in
+    assert driver.stats.slots == len(log.commands)
+
+
+def test_cli_drives_a_privileged_mlp_and_refuses_one_without_a_contract(privileged_mlp: Path, tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    from training.checkpoint import load_checkpoint, save_checkpoint
+    from training.cli import evaluate as eval_cli
+
+    out = tmp_path / "d"
+    assert eval_cli(["drive", "--model", str(privileged_mlp), "--label", "priv", "--baselines", "none", "--worlds", "1",
+                     "--minutes", "0.25", "--via", "inproc", "--pictures", "0", "--gifs", "0", "--out", str(out)]) == 0
+    summary = json.loads((out / "drive.json").read_text())
+    assert summary["drivers"]["priv"]["via"] == "inproc (torch)"
+    assert "privileged MLP: true rays" in (out / "drive.md").read_text()
+    capsys.readouterr()
+    old = load_checkpoint(privileged_mlp)
+    old.contract = None  # as `vanp-eval privileged` wrote it before it stored the contract
+    bare = save_checkpoint(tmp_path / "old" / "privileged-mlp.safetensors", old)
+    assert eval_cli(["drive", "--model", str(bare), "--baselines", "none", "--worlds", "1", "--minutes", "0.25",
+                     "--via", "inproc", "--goal-chord-margin", "off", "--out", str(tmp_path / "d2")]) == 2
+    err = capsys.readouterr().err
+    assert "saved without its contract" in err and "rerun `vanp-eval privileged`" in err and "Traceback" not in err

@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from export.contract import cpu_class
+from export.contract import Contract, cpu_class
 from training.dataset.format import Dataset
 from training.dataset.windows import FrameCache, WindowIndex
 from training.downstream.config import DownstreamConfig
@@ -60,6 +60,7 @@ RAY_RANGE = 5.0  # m: depth rays are capped here
 N_PEDS = 3
 PED_FIELDS = 5  # x, y, vx, vy, mask
 GOAL_FEATURES = 3  # goal_features(): distance / 10, cos(bearing), sin(bearing)
+PRIVILEGED_KIND = "privileged-mlp"  # checkpoint kind of ``<out>/privileged-mlp.safetensors``
 #: Input groups, in the order of :func:`window_inputs`' columns; ``inputs=`` leaves groups out (ablations).
 FEATURE_GROUPS = ("goal", "velocity", "rays", "pedestrians")
 
@@ -239,6 +240,37 @@ class PrivilegedMLP(nn.Module):
         return self.net((x[:, self.columns] - self.mean) / self.std).view(-1, self.horizon, 2)
 
 
+def load_privileged(path: Path | str) -> tuple[PrivilegedMLP, Contract, int]:
+    """A ``privileged-mlp.safetensors`` -> (the MLP in eval mode, its contract, τP); :class:`UserError` otherwise.
+
+    Checkpoints written before the contract was stored in them are refused with the command that remakes one.
+    """
+    from training.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path, kind=PRIVILEGED_KIND)
+    if ckpt.contract is None:
+        raise UserError(f"{path}: this privileged MLP was saved without its contract (an older vanp); "
+                        "rerun `vanp-eval privileged` to make one that can be driven")
+    st, contract = ckpt.state, ckpt.contract_obj()
+    try:
+        model = PrivilegedMLP(st["columns"].numpy(), int(ckpt.config["hidden"]), contract.actions.horizon,
+                              st["mean"].numpy(), st["std"].numpy())
+        model.load_state_dict(st)
+        tau_p = int(ckpt.extra["tau_p"])
+    except (KeyError, RuntimeError, ValueError) as exc:
+        raise UserError(f"{path}: not a privileged MLP this vanp can read ({exc})") from None
+    return model.eval(), contract, tau_p
+
+
+def slot_inputs(goal: np.ndarray, vel: np.ndarray, rays: np.ndarray, peds: np.ndarray) -> np.ndarray:
+    """One closed-loop instant -> (1, F) :func:`window_inputs` row: (2,) polar goal, (τP, 2) true (v, ω) oldest
+    first, (N_RAYS,) depths and (N_PEDS * PED_FIELDS,) pedestrians at the slot's frame."""
+    tau_p = len(vel)
+    priv = Privileged(np.asarray(vel, np.float64), np.tile(rays, (tau_p, 1)), np.tile(peds, (tau_p, 1)),
+                      np.ones(tau_p, bool))  # fmt: skip
+    return window_inputs(priv, np.array([tau_p - 1]), np.asarray(goal, np.float32)[None], tau_p)
+
+
 def input_stats(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean / std per input over the training windows; the goal features are left as the policies see them."""
     mean, std = x.mean(0), x.std(0)
@@ -394,9 +426,12 @@ def run_privileged(data: Path | str, test: Path | str, out: Path | str, *, confi
     ppred, ptarget = predict(mlp, priv_test, test_idx, tau_p)
     if not np.allclose(ptarget, gp.target):
         raise UserError("internal: the two baselines were scored on different test windows")
+    # The goal-only policy's contract (same data, goal definition and action limits): what `vanp-eval drive`
+    # needs to hand the MLP its local goal and to read its normalized actions back.
     save_checkpoint(out / "privileged-mlp.safetensors", Checkpoint(
-        kind="privileged-mlp", state={k: v.detach().cpu() for k, v in mlp.state_dict().items()},
+        kind=PRIVILEGED_KIND, state={k: v.detach().cpu() for k, v in mlp.state_dict().items()},
         config={"downstream": to_dict(cfg), "hidden": hidden, "inputs": mlp_metrics["inputs"]},
+        contract=goal_contract.to_dict(),
         metrics={k: v for k, v in mlp_metrics.items() if k != "history"},
         extra={"rays": N_RAYS, "ray_range_m": RAY_RANGE, "peds": N_PEDS, "tau_p": tau_p},
     ))  # fmt: skip

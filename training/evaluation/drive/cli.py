@@ -4,7 +4,8 @@ Each model drives every world through the expert's goal sequence, its camera str
 node over real Zenoh on loopback (``--via zenoh``, the default; started here unless ``--connect`` names a
 running one), or through ``vanp-serve`` (``--via http``; ``--url``) or the service engine in this process
 (``--via inproc``). A policy checkpoint (``.safetensors``, e.g. the goal-only policy, which has no ONNX
-export) drives in-process with torch. The expert and goal-only pure pursuit are in the table by default.
+export) drives in-process with torch, and so does ``vanp-eval privileged``'s ``privileged-mlp.safetensors``,
+handed the world's true state instead of a camera (what the learning recipe reaches when seeing is solved). The expert and goal-only pure pursuit are in the table by default.
 Writes ``drive.json`` and ``drive.md`` (means with 95 % CIs over worlds, then what each driver's contacts were
 with: the wall, a mapped or an unmapped obstacle, a pedestrian), ``<driver>/world<seed>.png``
 for the first ``--pictures`` worlds and ``<driver>/world<seed>.gif`` (camera + predicted path) for the
@@ -116,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from export.atomic import atomic_write_bytes, atomic_write_json
-    from training.evaluation.drive.drivers import CheckpointDriver, PursuitDriver
+    from training.evaluation.drive.drivers import CheckpointDriver, PrivilegedDriver, PursuitDriver
     from training.evaluation.drive.goals import expert_reference
     from training.evaluation.drive.harness import DriveConfig, drive, reference_log
     from training.evaluation.drive.metrics import aggregate, contact_table, markdown_table, world_metrics
@@ -173,7 +174,12 @@ def run(args: argparse.Namespace) -> int:
     labels = args.label or [model_label(m) for m in args.model]
     for label, model in zip(labels, args.model, strict=True):
         if Path(model).suffix == ".safetensors":
-            drivers.append((label, lambda m=model, lb=label: CheckpointDriver(m, name=lb), "inproc (torch)",
+            from training.evaluation.privileged import PRIVILEGED_KIND
+
+            cls = PrivilegedDriver if checkpoint_kind(model) == PRIVILEGED_KIND else CheckpointDriver
+            if cls is PrivilegedDriver:
+                notes[label] = "privileged MLP: true rays, velocity and pedestrians, no camera"
+            drivers.append((label, lambda m=model, lb=label, c=cls: c(m, name=lb), "inproc (torch)",
                             chord_margin(args.goal_chord_margin, model)))
         else:
             drivers.append((label, lambda m=model, lb=label: _served_driver(args, m, lb, out), args.via,
@@ -244,12 +250,25 @@ def chord_margin(flag: str, model: str | None) -> float | None:
         return None
     if Path(model).suffix == ".safetensors":
         from training.checkpoint import load_checkpoint
+        from training.evaluation.privileged import PRIVILEGED_KIND
         from training.policy_checkpoint import POLICY_KIND
 
-        return load_checkpoint(model, kind=POLICY_KIND).contract_obj().goal.chord_margin_m
+        ckpt = load_checkpoint(model, kind=(POLICY_KIND, PRIVILEGED_KIND))
+        if ckpt.kind == PRIVILEGED_KIND:
+            from training.evaluation.privileged import load_privileged
+
+            return load_privileged(model)[1].goal.chord_margin_m  # its refusal names the remedy
+        return ckpt.contract_obj().goal.chord_margin_m
     from training.evaluation.drive.transports import read_contract
 
     return read_contract(model).goal.chord_margin_m
+
+
+def checkpoint_kind(path: str) -> str:
+    """The ``kind`` a ``.safetensors`` checkpoint records (``policy``, ``privileged-mlp``, ...)."""
+    from training.checkpoint import load_checkpoint
+
+    return load_checkpoint(path).kind
 
 
 def _margin_note(margins: dict[str, float | None]) -> str:

@@ -1,7 +1,10 @@
-"""What decides in a closed-loop run: the driver interface, goal-only pure pursuit, an in-process checkpoint.
+"""What decides in a closed-loop run: the driver interface, goal-only pure pursuit, an in-process checkpoint,
+the privileged MLP.
 
 A driver sees what a robot's local policy sees — camera frames and the planner's local goal — never the
-world's state. Every camera frame is offered (:meth:`Driver.frame`); a frame that opens a new 4 Hz slot
+world's state. The one exception is the privileged-MLP baseline (:class:`PrivilegedDriver`), handed at each
+slot what perfect perception would report (:class:`PrivilegedView`): it measures how far the learning recipe
+gets when seeing is not the problem. Every camera frame is offered (:meth:`Driver.frame`); a frame that opens a new 4 Hz slot
 also carries the slot index and the local goal at that instant, and the driver answers it with a
 :class:`Plan` (τF commands ``dt`` apart, the ``/predict`` answer) or ``None`` (no answer: the window is
 not full yet, or the answer did not come). The served-artifact drivers live in :mod:`.transports`.
@@ -54,6 +57,16 @@ class Frame:
     jpeg: bytes | None  # JPEG (q90) of the native camera frame; None for drivers without vision
     slot: int | None = None  # the 4 Hz slot this frame opens (None: a frame within an already open slot)
     goal: np.ndarray | None = None  # (2,) local goal (distance m, bearing rad) at t, for slot frames
+    view: PrivilegedView | None = None  # the world's state at t, for slot frames of privileged drivers only
+
+
+@dataclass(frozen=True)
+class PrivilegedView:
+    """What perfect perception reports at one instant (:func:`training.evaluation.privileged.tick_features`)."""
+
+    vel: np.ndarray  # (2,) the robot's true (v, ω)
+    rays: np.ndarray  # (N_RAYS,) m, depth on the static map across the camera's field of view
+    peds: np.ndarray  # (N_PEDS * PED_FIELDS,) nearest pedestrians, robot frame
 
 
 @dataclass
@@ -194,6 +207,64 @@ class CheckpointDriver:
         try:
             with torch.no_grad():
                 out = self.model(torch.from_numpy(frames), torch.from_numpy(np.asarray(frame.goal, np.float32)[None]))
+        finally:
+            if prev != self.threads:
+                torch.set_num_threads(prev)
+        vel = denormalize_actions(out[0].numpy(), self.contract.actions).astype(np.float64)  # (τF, 2)
+        dt = self.contract.dt
+        return Plan(vel[:, 0], vel[:, 1], dt, integrate_unicycle(vel, dt))
+
+    def close(self) -> None:  # noqa: D102 - see Driver
+        pass
+
+
+class PrivilegedDriver:
+    """The privileged MLP of ``vanp-eval privileged`` (``privileged-mlp.safetensors``), driven in this process.
+
+    It gets no camera; at each slot the harness hands it :class:`PrivilegedView` (``privileged = True``), and
+    it keeps the last τP true velocities itself, so its inputs are laid out exactly as in training
+    (:func:`training.evaluation.privileged.slot_inputs`).
+    """
+
+    vision = False
+    all_frames = False
+    privileged = True
+
+    def __init__(self, checkpoint: Path | str, name: str | None = None, threads: int = 1) -> None:
+        import torch
+
+        from training.evaluation.privileged import load_privileged
+
+        self._torch = torch
+        self.threads = threads  # as CheckpointDriver: answers with a fixed thread count
+        self.model, self.contract, self.tau_p = load_privileged(checkpoint)
+        self.name = name or "privileged-mlp"
+        self.stats = DriverStats()
+        self._vel: deque[np.ndarray] = deque(maxlen=self.tau_p)
+
+    def start(self, run_id: str) -> None:  # noqa: D102 - see Driver
+        self.stats = DriverStats()
+        self._vel.clear()
+
+    def frame(self, frame: Frame) -> Plan | None:  # noqa: D102 - see Driver
+        from training.evaluation.privileged import slot_inputs
+
+        if frame.slot is None:
+            return None
+        if frame.view is None or frame.goal is None:
+            raise ValueError("PrivilegedDriver needs the harness's privileged view at every slot frame")
+        self._vel.append(np.asarray(frame.view.vel, np.float64))
+        if len(self._vel) < self.tau_p:
+            return None
+        self.stats.slots += 1
+        x = slot_inputs(frame.goal, np.stack(self._vel), frame.view.rays, frame.view.peds)  # (1, F)
+        torch = self._torch
+        prev = torch.get_num_threads()
+        if prev != self.threads:
+            torch.set_num_threads(self.threads)
+        try:
+            with torch.no_grad():
+                out = self.model(torch.from_numpy(x))  # (1, τF, 2) normalized
         finally:
             if prev != self.threads:
                 torch.set_num_threads(prev)

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from training.evaluation.drive.drivers import Driver, Frame, Plan, encode_jpeg
+from training.evaluation.drive.drivers import Driver, Frame, Plan, PrivilegedView, encode_jpeg
 from training.evaluation.drive.goals import (
     CENSORED,
     COLLISION,
@@ -136,6 +136,15 @@ def reference_log(ref: Reference, seconds: float) -> RunLog:
                   ped_xy=ref.ped_xy[: ticks + 1], min_ped_clearance=ref.min_ped_clearance[:ticks])
 
 
+def privileged_view(world: World) -> PrivilegedView:
+    """The world's state now, as the privileged MLP was trained on it (``privileged_state``'s per-tick features)."""
+    from training.evaluation.privileged import tick_features
+
+    vel = world.robot.vel.copy()
+    rays, peds = tick_features(world.layout.static.sdf, world.gt_pose, vel, world.crowd.pos, world.crowd.vel)
+    return PrivilegedView(vel=vel, rays=rays, peds=peds)
+
+
 def drive(seed: int, driver: Driver, ref: Reference, cfg: DriveConfig, run_id: str | None = None,
           scenario: Callable[[World], None] | None = None) -> RunLog:
     """One closed-loop run of ``driver`` in world ``seed`` over the expert's goal sequence ``ref``.
@@ -152,6 +161,7 @@ def drive(seed: int, driver: Driver, ref: Reference, cfg: DriveConfig, run_id: s
     sampler = SlotSampler()
     driver.start(run_id or f"w{seed}")
     latency_steps = int(round(cfg.latency_s * PHYSICS_HZ))
+    privileged = bool(getattr(driver, "privileged", False))
     pending: deque[tuple[int, int, Plan]] = deque()  # (substep it applies from, substep of its frame, plan)
     active: tuple[int, Plan] | None = None  # (substep of its frame, plan)
     log = RunLog(seed=int(seed), driver=driver.name, goals=[], poses=np.empty((0, 3)), contact=np.empty(0, bool),
@@ -181,7 +191,8 @@ def drive(seed: int, driver: Driver, ref: Reference, cfg: DriveConfig, run_id: s
                     rgb = world.render() if driver.vision else None
                     jpeg = encode_jpeg(rgb) if rgb is not None else None
                     goal = local_goal(world.gt_pose, current_goal()) if slot is not None else None
-                    plan = driver.frame(Frame(t=t, jpeg=jpeg, slot=slot, goal=goal))
+                    view = privileged_view(world) if slot is not None and privileged else None
+                    plan = driver.frame(Frame(t=t, jpeg=jpeg, slot=slot, goal=goal, view=view))
                     if slot is not None and jpeg is not None and goal is not None:
                         log.observations.append((slot, jpeg, goal))
                     if plan is not None:
