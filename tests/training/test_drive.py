@@ -644,3 +644,42 @@ def test_cli_drives_a_privileged_mlp_and_refuses_one_without_a_contract(privileg
                      "--via", "inproc", "--goal-chord-margin", "off", "--out", str(tmp_path / "d2")]) == 2
     err = capsys.readouterr().err
     assert "saved without its contract" in err and "rerun `vanp-eval privileged`" in err and "Traceback" not in err
+
+
+def test_privileged_dagger_bench_labels_each_tick_with_the_experts_next_commands(tiny_policy_checkpoint: Path,
+                                                                                 tmp_path: Path, capsys) -> None:
+    """``bench/privileged_dagger.py``: an expert run's windows are its true state at t -> the expert's own
+    commands at t .. t+19 (checked against the expert driven directly), and the command writes one drivable
+    checkpoint per stage; bad arguments exit 2."""
+    from bench.privileged_dagger import HORIZON, TAU_P, main, run_world
+    from export.contract import normalize_actions
+    from training.checkpoint import load_checkpoint
+    from training.evaluation.drive.drivers import PrivilegedDriver
+    from training.world.expert import Expert
+
+    spec = load_checkpoint(tiny_policy_checkpoint).contract_obj().actions
+    x, y = run_world(SEED, 30, spec)
+    world = World()
+    world.reset(SEED)
+    expert = Expert.for_world(world)
+    cmds, vels = [], []
+    for _ in range(30):
+        vels.append(world.robot.vel.copy())
+        cmds.append(expert.act())
+        world.step(*cmds[-1])
+    want = normalize_actions(np.asarray(cmds, np.float32), spec)
+    assert x.shape[0] == y.shape[0] == 30 - HORIZON - TAU_P + 2  # t = 5 .. 10
+    np.testing.assert_allclose(y[0], want[TAU_P - 1 : TAU_P - 1 + HORIZON], atol=1e-6)
+    np.testing.assert_allclose(y[-1], want[-HORIZON:], atol=1e-6)
+    np.testing.assert_allclose(x[0, 3 : 3 + 2 * TAU_P], np.stack(vels[:TAU_P]).reshape(-1), atol=1e-6)  # true (v, ω)
+
+    out = tmp_path / "pd"
+    assert main(["--contract-from", str(tiny_policy_checkpoint), "--out", str(out), "--bc-worlds", "1", "--val-worlds", "1",
+                 "--dagger-worlds", "1", "--rounds", "1", "--epochs", "1", "--ticks", "30"]) == 0
+    stages = [json.loads(line)["stage"] for line in capsys.readouterr().out.splitlines()]
+    assert stages == ["bc", "dagger1"]
+    for stage in stages:
+        PrivilegedDriver(out / stage / "privileged-mlp.safetensors")  # loads: contract and τP recorded
+    assert main(["--contract-from", str(tiny_policy_checkpoint), "--out", str(out), "--ticks", "10"]) == 2
+    assert main(["--contract-from", str(tmp_path / "none.safetensors"), "--out", str(out)]) == 2
+    assert "--contract-from" in capsys.readouterr().err
