@@ -5,7 +5,8 @@ node over real Zenoh on loopback (``--via zenoh``, the default; started here unl
 running one), or through ``vanp-serve`` (``--via http``; ``--url``) or the service engine in this process
 (``--via inproc``). A policy checkpoint (``.safetensors``, e.g. the goal-only policy, which has no ONNX
 export) drives in-process with torch, and so does ``vanp-eval privileged``'s ``privileged-mlp.safetensors``,
-handed the world's true state instead of a camera (what the learning recipe reaches when seeing is solved). The expert and goal-only pure pursuit are in the table by default.
+handed the world's true state instead of a camera (what the learning recipe reaches when seeing is solved).
+The expert and goal-only pure pursuit are in the table by default.
 Writes ``drive.json`` and ``drive.md`` (means with 95 % CIs over worlds, then what each driver's contacts were
 with: the wall, a mapped or an unmapped obstacle, a pedestrian), ``<driver>/world<seed>.png``
 for the first ``--pictures`` worlds and ``<driver>/world<seed>.gif`` (camera + predicted path) for the

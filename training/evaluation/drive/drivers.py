@@ -4,10 +4,12 @@ the privileged MLP.
 A driver sees what a robot's local policy sees — camera frames and the planner's local goal — never the
 world's state. The one exception is the privileged-MLP baseline (:class:`PrivilegedDriver`), handed at each
 slot what perfect perception would report (:class:`PrivilegedView`): it measures how far the learning recipe
-gets when seeing is not the problem. Every camera frame is offered (:meth:`Driver.frame`); a frame that opens a new 4 Hz slot
-also carries the slot index and the local goal at that instant, and the driver answers it with a
-:class:`Plan` (τF commands ``dt`` apart, the ``/predict`` answer) or ``None`` (no answer: the window is
-not full yet, or the answer did not come). The served-artifact drivers live in :mod:`.transports`.
+gets when seeing is not the problem.
+
+Every camera frame is offered (:meth:`Driver.frame`); a frame that opens a new 4 Hz slot also carries the slot
+index and the local goal at that instant, and the driver answers it with a :class:`Plan` (τF commands ``dt``
+apart, the ``/predict`` answer) or ``None`` (no answer: the window is not full yet, or the answer did not come).
+The served-artifact drivers live in :mod:`.transports`.
 """
 
 from __future__ import annotations

@@ -13,7 +13,9 @@ Goals: each driver gets the expert's finished goals in order. A goal is reached 
 reached within ``timeout_factor`` times the expert's time for it, it fails and the next one is set.
 Collisions (a blocked substep) are counted, not episode-ending, unless ``stop_on_collision`` fails the
 goal at its first contact. A goal still open when the run's time is up is censored (not scored). The
-first goal's clock starts with the first answer (a policy needs τP frames before it can answer).
+first goal's clock starts with the first answer (a policy needs τP frames before it can answer). A
+privileged driver (``privileged = True``, the privileged-MLP baseline) also gets the world's true state at each
+slot frame (:func:`privileged_view`).
 """
 
 from __future__ import annotations
