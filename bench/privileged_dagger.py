@@ -17,9 +17,9 @@ checkpoint of the built-in world, e.g. ``artifacts/default.work/runs/policy/chec
 Behaviour cloning: ``--bc-worlds`` expert runs (seed 7). Round r: ``--dagger-worlds`` runs (seed 7 + 10 r) driven
 by the previous MLP mixed with the expert at β = 0.5^r (its goal 4 m along the route, the drive harness's), every
 visited state labelled by the expert, aggregated, and the MLP retrained from scratch. Validation: ``--val-worlds``
-expert runs (seed 6), the epoch with the lowest normalized MSE kept. The held-out drive seeds (9, 10, 11) are
-never used. It differs from ``vanp-eval privileged`` in that nothing is curated and L is drawn once per tick, not
-per epoch; it is a measurement of the recipe, not a model to ship.
+expert runs (seed 6), the epoch with the lowest normalized MSE kept (``--select last``: the last epoch). The
+held-out drive seeds (9, 10, 11) are never used. It differs from ``vanp-eval privileged`` in that nothing is
+curated and L is drawn once per tick, not per epoch; it is a measurement of the recipe, not a model to ship.
 """
 
 from __future__ import annotations
@@ -80,8 +80,10 @@ def run_world(seed: int, ticks: int, spec, policy=None, beta: float = 1.0) -> tu
     return np.stack(xs), np.stack(ys).astype(np.float32)  # (N, F), (N, τF, 2)
 
 
-def train(x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndarray, epochs: int, seed: int = 0):  # noqa: ANN201
-    """A fresh PrivilegedMLP on (x, y), AdamW, batch 64; the epoch with the lowest validation MSE -> (model, info)."""
+def train(x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndarray, epochs: int, seed: int = 0,  # noqa: ANN201
+          select: str = "val"):
+    """A fresh PrivilegedMLP on (x, y), AdamW, batch 64 -> (model, info): the epoch with the lowest validation MSE
+    (``select="val"``), or the last one (``"last"``)."""
     import torch
     from torch import nn
 
@@ -106,7 +108,7 @@ def train(x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndarray, epochs: 
         model.eval()
         with torch.no_grad():
             val = float(nn.functional.mse_loss(model(xvt), yvt))
-        if val < best[0]:
+        if val < best[0] or select == "last":
             best = (val, copy.deepcopy(model.state_dict()), epoch)
     model.load_state_dict(best[1])
     return model.eval(), {"val_mse_norm": round(best[0], 5), "best_epoch": best[2], "windows": len(x)}
@@ -123,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--ticks", type=int, default=80)
+    p.add_argument("--select", choices=("val", "last"), default="val",
+                   help="keep the epoch with the lowest validation MSE on expert worlds (default) or the last one")
     args = p.parse_args(argv)
     if min(args.bc_worlds, args.val_worlds, args.epochs) < 1 or args.rounds < 0 or args.dagger_worlds < 1:
         print("bench/privileged_dagger.py: --bc-worlds, --val-worlds, --dagger-worlds, --epochs >= 1 and --rounds >= 0",
@@ -159,13 +163,13 @@ def main(argv: list[str] | None = None) -> int:
 
     xv, yv = runs(VAL_SEED, args.val_worlds)
     x, y = runs(BC_SEED, args.bc_worlds)
-    model, info = train(x, y, xv, yv, args.epochs)
+    model, info = train(x, y, xv, yv, args.epochs, select=args.select)
     save(model, "bc", info)
     for r in range(1, args.rounds + 1):
         beta = 0.5**r
         xd, yd = runs(BC_SEED + 10 * r, args.dagger_worlds, model, beta)
         x, y = np.concatenate([x, xd]), np.concatenate([y, yd])
-        model, info = train(x, y, xv, yv, args.epochs)
+        model, info = train(x, y, xv, yv, args.epochs, select=args.select)
         save(model, f"dagger{r}", {**info, "beta": beta})
     return 0
 

@@ -683,3 +683,17 @@ def test_privileged_dagger_bench_labels_each_tick_with_the_experts_next_commands
     assert main(["--contract-from", str(tiny_policy_checkpoint), "--out", str(out), "--ticks", "10"]) == 2
     assert main(["--contract-from", str(tmp_path / "none.safetensors"), "--out", str(out)]) == 2
     assert "--contract-from" in capsys.readouterr().err
+
+
+def test_privileged_dagger_bench_keeps_the_best_validation_epoch_or_the_last() -> None:
+    """``train(select=...)``: validation targets opposite to the training ones get worse as training fits, so
+    ``val`` keeps an early epoch and ``last`` the last one (the two picks can be told apart)."""
+    from bench.privileged_dagger import HORIZON, train
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(256, 12)).astype(np.float32)
+    y = np.repeat(np.tanh(x[:, :2])[:, None, :], HORIZON, axis=1).astype(np.float32)  # (N, τF, 2)
+    _, by_val = train(x, y, x, -y, epochs=6, select="val")
+    _, by_last = train(x, y, x, -y, epochs=6, select="last")
+    assert by_last["best_epoch"] == 5
+    assert by_val["best_epoch"] < 5 and by_val["val_mse_norm"] < by_last["val_mse_norm"]
