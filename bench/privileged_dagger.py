@@ -20,6 +20,7 @@ visited state labelled by the expert, aggregated, and the MLP retrained from scr
 expert runs (seed 6), the epoch with the lowest normalized MSE kept (``--select last``: the last epoch). The
 held-out drive seeds (9, 10, 11) are never used. It differs from ``vanp-eval privileged`` in that nothing is
 curated and L is drawn once per tick, not per epoch; it is a measurement of the recipe, not a model to ship.
+``--inputs goal,rays,pedestrians`` (say) trains every stage on those groups only, to ask which of them recovery needs.
 """
 
 from __future__ import annotations
@@ -81,17 +82,19 @@ def run_world(seed: int, ticks: int, spec, policy=None, beta: float = 1.0) -> tu
 
 
 def train(x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndarray, epochs: int, seed: int = 0,  # noqa: ANN201
-          select: str = "val"):
-    """A fresh PrivilegedMLP on (x, y), AdamW, batch 64 -> (model, info): the epoch with the lowest validation MSE
-    (``select="val"``), or the last one (``"last"``)."""
+          select: str = "val", inputs: tuple[str, ...] | None = None):
+    """A fresh PrivilegedMLP on the ``inputs`` groups of (x, y) (None: all), AdamW, batch 64 -> (model, info): the
+    epoch with the lowest validation MSE (``select="val"``), or the last one (``"last"``)."""
     import torch
     from torch import nn
 
-    from training.evaluation.privileged import PrivilegedMLP, input_stats
+    from training.evaluation.privileged import PrivilegedMLP, group_columns, input_stats
 
     torch.manual_seed(seed)
-    mean, std = input_stats(x)
-    model = PrivilegedMLP(np.arange(x.shape[1]), HIDDEN, HORIZON, mean, std)
+    # The model picks its columns: the driver still hands it every group.
+    cols = group_columns(inputs, TAU_P) if inputs else np.arange(x.shape[1])
+    mean, std = input_stats(x[:, cols])
+    model = PrivilegedMLP(cols, HIDDEN, HORIZON, mean, std)
     opt = torch.optim.AdamW(model.parameters(), 3e-4, weight_decay=0.01)
     xt, yt, xvt, yvt = (torch.from_numpy(a) for a in (x, y, xv, yv))
     order = np.random.default_rng(seed)
@@ -127,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ticks", type=int, default=80)
     p.add_argument("--select", choices=("val", "last"), default="val",
                    help="keep the epoch with the lowest validation MSE on expert worlds (default) or the last one")
+    p.add_argument("--inputs", help="comma list of the input groups the MLP sees, goal among them (an ablation; "
+                   "default: all of training.evaluation.privileged.FEATURE_GROUPS)")
     args = p.parse_args(argv)
     if min(args.bc_worlds, args.val_worlds, args.epochs) < 1 or args.rounds < 0 or args.dagger_worlds < 1:
         print("bench/privileged_dagger.py: --bc-worlds, --val-worlds, --dagger-worlds, --epochs >= 1 and --rounds >= 0",
@@ -139,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from training.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
     from training.errors import UserError
-    from training.evaluation.privileged import PRIVILEGED_KIND
+    from training.evaluation.privileged import PRIVILEGED_KIND, group_columns
     from training.world.synth import world_seed
 
     torch.set_num_threads(1)
@@ -147,6 +152,13 @@ def main(argv: list[str] | None = None) -> int:
         contract = load_checkpoint(args.contract_from).contract_obj()
     except UserError as exc:
         print(f"bench/privileged_dagger.py: --contract-from: {exc}", file=sys.stderr)
+        return 2
+    inputs = tuple(args.inputs.split(",")) if args.inputs else None
+    try:
+        if inputs:
+            group_columns(inputs, TAU_P)  # refuses unknown or repeated groups and a missing goal
+    except UserError as exc:
+        print(f"bench/privileged_dagger.py: {exc}", file=sys.stderr)
         return 2
     spec, out, t0 = contract.actions, Path(args.out), time.perf_counter()
 
@@ -163,13 +175,13 @@ def main(argv: list[str] | None = None) -> int:
 
     xv, yv = runs(VAL_SEED, args.val_worlds)
     x, y = runs(BC_SEED, args.bc_worlds)
-    model, info = train(x, y, xv, yv, args.epochs, select=args.select)
+    model, info = train(x, y, xv, yv, args.epochs, select=args.select, inputs=inputs)
     save(model, "bc", info)
     for r in range(1, args.rounds + 1):
         beta = 0.5**r
         xd, yd = runs(BC_SEED + 10 * r, args.dagger_worlds, model, beta)
         x, y = np.concatenate([x, xd]), np.concatenate([y, yd])
-        model, info = train(x, y, xv, yv, args.epochs, select=args.select)
+        model, info = train(x, y, xv, yv, args.epochs, select=args.select, inputs=inputs)
         save(model, f"dagger{r}", {**info, "beta": beta})
     return 0
 

@@ -697,3 +697,33 @@ def test_privileged_dagger_bench_keeps_the_best_validation_epoch_or_the_last() -
     _, by_last = train(x, y, x, -y, epochs=6, select="last")
     assert by_last["best_epoch"] == 5
     assert by_val["best_epoch"] < 5 and by_val["val_mse_norm"] < by_last["val_mse_norm"]
+
+
+def test_privileged_dagger_bench_ablation_reads_only_its_input_groups(tiny_policy_checkpoint: Path, tmp_path: Path,
+                                                                       capsys) -> None:
+    """``--inputs goal,rays``: the saved MLP picks the goal and ray columns of the full driver row, so changing
+    the velocity and pedestrian columns changes nothing and changing a ray does; a bad group exits 2."""
+    import torch
+
+    from bench.privileged_dagger import TAU_P, main
+    from training.evaluation.privileged import GOAL_FEATURES, N_PEDS, N_RAYS, PED_FIELDS, load_privileged
+
+    out = tmp_path / "pd"
+    args = ["--contract-from", str(tiny_policy_checkpoint), "--out", str(out), "--bc-worlds", "1", "--val-worlds", "1",
+            "--rounds", "0", "--epochs", "2", "--ticks", "30"]
+    assert main([*args, "--inputs", "goal,rays"]) == 0
+    model, _, _ = load_privileged(out / "bc" / "privileged-mlp.safetensors")
+    rays = np.arange(GOAL_FEATURES + 2 * TAU_P, GOAL_FEATURES + 2 * TAU_P + N_RAYS)
+    assert model.columns.tolist() == [*range(GOAL_FEATURES), *rays]
+    width = GOAL_FEATURES + 2 * TAU_P + N_RAYS + N_PEDS * PED_FIELDS  # a whole slot_inputs row
+    x = torch.from_numpy(np.random.default_rng(1).normal(size=(4, width)).astype(np.float32))
+    others = x.clone()
+    others[:, GOAL_FEATURES : GOAL_FEATURES + 2 * TAU_P] += 5.0  # velocity
+    others[:, rays[-1] + 1 :] += 5.0  # pedestrians
+    ray = x.clone()
+    ray[:, rays[0]] += 5.0
+    with torch.no_grad():
+        assert torch.equal(model(x), model(others)) and not torch.equal(model(x), model(ray))
+    capsys.readouterr()
+    assert main([*args, "--inputs", "rays"]) == 2
+    assert "including goal" in capsys.readouterr().err
