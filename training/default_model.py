@@ -67,10 +67,13 @@ FULL = Plan(
         "optim.warmup_epochs=0.5",
     ),
     downstream_config="downstream-cpu.yaml",
-    downstream_overrides=("optim.epochs=50",),
-    dagger_rounds=1,
+    # The last epoch, not the one with the lowest open-loop MSE on the expert's validation worlds: that rule picked
+    # epochs 0-9 of the DAgger rounds, and keeping the last one with a second round took the same build from 29 to
+    # 44 goals on 60 held-out worlds (docs/drive.md, stop 31). 30 epochs keep two rounds inside the 15-min build.
+    downstream_overrides=("optim.epochs=30", "optim.select=last"),
+    dagger_rounds=2,
     dagger_beta=0.5,
-    # 60 new worlds in the one round: of the candidates, the most goals reached on 60 held-out worlds (docs/drive.md, stop 25).
+    # 60 new worlds per round: of the candidates, the most goals reached on 60 held-out worlds (docs/drive.md, stop 25).
     dagger_worlds=60,
 )  # fmt: skip
 QUICK = Plan(
