@@ -154,9 +154,14 @@ def test_32_concurrent_clients_all_get_their_own_answer(http_server: ServerProce
                 health_ms.append((time.perf_counter() - t) * 1e3)
                 time.sleep(0.02)
 
+    # Every client is built before any sends: building one (an SSL context, even for http) takes milliseconds of
+    # CPU, and 32 built one after another let each request be served alone before the next arrived.
+    ready = threading.Barrier(32, timeout=60)
+
     def one(i: int) -> tuple[int, dict[str, Any]]:
         w = windows[i % len(windows)]
         with httpx.Client(base_url=http_server.url, timeout=60.0) as c:
+            ready.wait()
             r = c.post("/predict", json=w.body, headers=AUTH) if i % 2 else c.post("/predict", headers=AUTH,
                                                                                    **_multipart(w))
             assert r.status_code == 200, r.text
