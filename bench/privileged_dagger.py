@@ -154,12 +154,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench/privileged_dagger.py: --contract-from: {exc}", file=sys.stderr)
         return 2
     inputs = tuple(args.inputs.split(",")) if args.inputs else None
-    try:
-        if inputs:
+    if inputs:
+        try:
             group_columns(inputs, TAU_P)  # refuses unknown or repeated groups and a missing goal
-    except UserError as exc:
-        print(f"bench/privileged_dagger.py: {exc}", file=sys.stderr)
-        return 2
+        except UserError as exc:
+            print(f"bench/privileged_dagger.py: --inputs: {exc}", file=sys.stderr)
+            return 2
     spec, out, t0 = contract.actions, Path(args.out), time.perf_counter()
 
     def runs(seed: int, n: int, policy=None, beta: float = 1.0) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001

@@ -69,7 +69,8 @@ FULL = Plan(
     downstream_config="downstream-cpu.yaml",
     # The last epoch, not the one with the lowest open-loop MSE on the expert's validation worlds: that rule picked
     # epochs 0-9 of the DAgger rounds, and keeping the last one with a second round took the same build from 29 to
-    # 44 goals on 60 held-out worlds (docs/drive.md, stop 31). 30 epochs keep two rounds inside the 15-min build.
+    # 44 goals on 60 held-out worlds, 53 with 30 epochs (docs/drive.md, stop 31), which keep two rounds inside the
+    # 15-min build.
     downstream_overrides=("optim.epochs=30", "optim.select=last"),
     dagger_rounds=2,
     dagger_beta=0.5,

@@ -701,8 +701,9 @@ def test_privileged_dagger_bench_keeps_the_best_validation_epoch_or_the_last() -
 
 def test_privileged_dagger_bench_ablation_reads_only_its_input_groups(tiny_policy_checkpoint: Path, tmp_path: Path,
                                                                        capsys) -> None:
-    """``--inputs goal,rays``: the saved MLP picks the goal and ray columns of the full driver row, so changing
-    the velocity and pedestrian columns changes nothing and changing a ray does; a bad group exits 2."""
+    """``--inputs goal,rays`` from the command line (with ``--select last``, whose pick the test above tells apart):
+    the saved MLP picks the goal and ray columns of the full driver row, so changing the velocity and pedestrian
+    columns changes nothing and changing a ray does; a bad group exits 2."""
     import torch
 
     from bench.privileged_dagger import TAU_P, main
@@ -711,7 +712,7 @@ def test_privileged_dagger_bench_ablation_reads_only_its_input_groups(tiny_polic
     out = tmp_path / "pd"
     args = ["--contract-from", str(tiny_policy_checkpoint), "--out", str(out), "--bc-worlds", "1", "--val-worlds", "1",
             "--rounds", "0", "--epochs", "2", "--ticks", "30"]
-    assert main([*args, "--inputs", "goal,rays"]) == 0
+    assert main([*args, "--inputs", "goal,rays", "--select", "last"]) == 0
     model, _, _ = load_privileged(out / "bc" / "privileged-mlp.safetensors")
     rays = np.arange(GOAL_FEATURES + 2 * TAU_P, GOAL_FEATURES + 2 * TAU_P + N_RAYS)
     assert model.columns.tolist() == [*range(GOAL_FEATURES), *rays]
