@@ -80,9 +80,8 @@ def _by_op(path: Path, batch: int, runs: int) -> dict[str, float]:
 
 def bench_model(name: str, model: Any, contract: Any, data: Path, work: Path, rounds: int) -> dict[str, Any]:
     """Export, quantize both ways, check accuracy, time and profile."""
-    import torch
 
-    from export.checks import accuracy, load_windows, run_policy, session
+    from export.checks import accuracy, load_windows, run_policy, session, torch_reference
     from export.onnx_export import export_policy
     from export.quantize import INT8_SCHEME, qdq_reference_session, to_int8_static
 
@@ -97,27 +96,28 @@ def bench_model(name: str, model: Any, contract: Any, data: Path, work: Path, ro
         INT8_SCHEME: to_int8_static(fp32, out / "new.onnx", calib, contract, out),
     }
     sess = {k: session(p, threads=1) for k, p in paths.items()}
-    with torch.no_grad():
-        ref = model(torch.from_numpy(held.frames), torch.from_numpy(held.goal)).numpy()
+    ref = torch_reference(model, held.frames, held.goal, velocity=held.velocity, contract=contract)
+    vel = held.velocity  # (N, τP, 2) odometry for a model that takes it (the default), else None
     acc_ref = accuracy(ref, held.actions)
     schemes: dict[str, dict[str, Any]] = {}
     for k in paths:
-        got = run_policy(sess[k], contract, held.frames, held.goal)
+        got = run_policy(sess[k], contract, held.frames, held.goal, velocity=vel)
         schemes[k] = {
             "max_abs_vs_torch": float(np.abs(got - ref).max()),
             "mse_5s_change": accuracy(got, held.actions)["mse_5s"] / acc_ref["mse_5s"] - 1.0,
         }
         if k != "fp32":
-            qdq = run_policy(qdq_reference_session(paths[k]), contract, held.frames, held.goal)
+            qdq = run_policy(qdq_reference_session(paths[k]), contract, held.frames, held.goal, velocity=vel)
             schemes[k]["qdq_reference_max_abs_vs_torch"] = float(np.abs(qdq - ref).max())
 
-    f1, g1 = held.frames[:1], held.goal[:1]
-    f8, g8 = held.frames[np.arange(8) % len(held)], held.goal[np.arange(8) % len(held)]
+    eight = np.arange(8) % len(held)
+    f1, g1, v1 = held.frames[:1], held.goal[:1], None if vel is None else vel[:1]
+    f8, g8, v8 = held.frames[eight], held.goal[eight], None if vel is None else vel[eight]
     reps = {1: 10, 8: 2}  # runs per timed call, so one timing is not a single ~1 ms call
     calls = {
-        (k, b): (lambda s=s, f=f, g=g, b=b: [run_policy(s, contract, f, g, batch=b) for _ in range(reps[b])])
+        (k, b): (lambda s=s, f=f, g=g, v=v, b=b: [run_policy(s, contract, f, g, batch=b, velocity=v) for _ in range(reps[b])])
         for k, s in sess.items()
-        for b, f, g in ((1, f1, g1), (8, f8, g8))
+        for b, f, g, v in ((1, f1, g1, v1), (8, f8, g8, v8))
     }
     for fn in calls.values():  # warm-up
         fn()

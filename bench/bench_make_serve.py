@@ -47,7 +47,10 @@ def _request_body(contract: dict[str, Any]) -> bytes:
         buf = io.BytesIO()
         Image.fromarray(rng.integers(0, 256, (spec["height"], spec["width"], 3), dtype=np.uint8)).save(buf, "PNG")
         frames.append(base64.b64encode(buf.getvalue()).decode())
-    return json.dumps({"frames": frames, "goal": {"distance": 5.0, "bearing": 0.2}}).encode()
+    body: dict[str, object] = {"frames": frames, "goal": {"distance": 5.0, "bearing": 0.2}}
+    if contract["io"].get("velocity_name"):  # the default model also takes the robot's odometry: at rest
+        body["velocity"] = [[0.0, 0.0]] * spec["n_frames"]
+    return json.dumps(body).encode()
 
 
 def _size_bytes(root: Path) -> int:

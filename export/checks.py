@@ -22,7 +22,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from export.contract import Contract
+from export.contract import Contract, denormalize_actions
 from export.errors import ExportError
 
 log = logging.getLogger(__name__)
@@ -50,9 +50,19 @@ class Windows:
     split: str
     indices: list[int]  # positions in the split's window index
     total: int  # windows in the split
+    velocity: np.ndarray | None = None  # (N, τP, 2) float32 physical odometry (v, ω), for a model that takes it
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    def feeds(self, contract: Contract, rows: Any = slice(None)) -> dict[str, np.ndarray]:
+        """The policy graph's inputs for ``rows`` of these windows (frames, goal, and the velocity when taken)."""
+        io = contract.io
+        out = {io.frames_name: self.frames[rows], io.goal_name: self.goal[rows]}
+        if contract.takes_velocity:
+            assert io.velocity_name is not None and self.velocity is not None
+            out[io.velocity_name] = self.velocity[rows]
+        return out
 
 
 @dataclass
@@ -103,8 +113,13 @@ def load_windows(data_dir: Path, contract: Contract, split: str, n: int) -> Wind
     h = min(contract.goal.horizon_steps, tf)
     cfg = WindowConfig(n_past=contract.input.n_frames, n_future=tf, goal_horizon=(h, h))
     index = WindowIndex(ds, split, cfg, contract.actions)  # training's DatasetError names an unknown or empty split
+    if contract.takes_velocity:
+        index.attach_velocity()
     picks = sorted({int(i) for i in np.linspace(0, len(index) - 1, min(n, len(index))).round()})
     batch = index.batch(np.asarray(picks))
+    velocity = None
+    if contract.takes_velocity:  # the graph takes physical units (it normalizes inside)
+        velocity = denormalize_actions(batch["velocity"], contract.actions).astype(np.float32)
     return Windows(
         frames=batch["frames"],
         goal=batch["goal"],
@@ -112,6 +127,7 @@ def load_windows(data_dir: Path, contract: Contract, split: str, n: int) -> Wind
         split=split,
         indices=picks,
         total=len(index),
+        velocity=velocity,
     )
 
 
@@ -124,33 +140,49 @@ def session(path: Path, threads: int = 1) -> ort.InferenceSession:
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
-def run_policy(sess: ort.InferenceSession, contract: Contract, frames: np.ndarray, goal: np.ndarray, batch: int = 8) -> np.ndarray:
-    """``policy.onnx`` on (N, τP, H, W, 3) u8 + (N, 2) in batches -> (N, τF, 2)."""
+def _velocity_feed(contract: Contract, velocity: np.ndarray | None) -> dict[str, np.ndarray]:
+    if not contract.takes_velocity:
+        return {}
+    if velocity is None or contract.io.velocity_name is None:
+        raise ExportError("this model takes the robot's velocity (contract io.velocity_name): pass (N, τP, 2)")
+    return {contract.io.velocity_name: velocity}
+
+
+def run_policy(sess: ort.InferenceSession, contract: Contract, frames: np.ndarray, goal: np.ndarray, batch: int = 8,
+               velocity: np.ndarray | None = None) -> np.ndarray:
+    """``policy.onnx`` on (N, τP, H, W, 3) u8 + (N, 2) [+ (N, τP, 2) physical velocity] in batches -> (N, τF, 2)."""
     io = contract.io
-    outs = [
-        sess.run([io.actions_name], {io.frames_name: frames[i : i + batch], io.goal_name: goal[i : i + batch]})[0]
-        for i in range(0, len(frames), batch)
-    ]
+    feeds = {io.frames_name: frames, io.goal_name: goal, **_velocity_feed(contract, velocity)}
+    outs = [sess.run([io.actions_name], {k: v[i : i + batch] for k, v in feeds.items()})[0]
+            for i in range(0, len(frames), batch)]
     return np.concatenate(outs)
 
 
-def run_streaming(
-    enc: ort.InferenceSession, head: ort.InferenceSession, contract: Contract, frames: np.ndarray, goal: np.ndarray
-) -> np.ndarray:
+def run_streaming(enc: ort.InferenceSession, head: ort.InferenceSession, contract: Contract, frames: np.ndarray,
+                  goal: np.ndarray, velocity: np.ndarray | None = None) -> np.ndarray:
     """Encoder on every frame, then the head on the τP embeddings: (N, τP, H, W, 3) -> (N, τF, 2)."""
     io = contract.io
     n, t = frames.shape[:2]
     emb = enc.run([io.embeddings_name], {io.frame_name: frames.reshape(n * t, *frames.shape[2:])})[0]  # (N*τP, E)
     emb = emb.reshape(n, t, -1)  # (N, τP, E)
-    return head.run([io.actions_name], {io.embeddings_name: emb, io.goal_name: goal})[0]
+    return head.run([io.actions_name], {io.embeddings_name: emb, io.goal_name: goal,
+                                        **_velocity_feed(contract, velocity)})[0]
 
 
-def torch_reference(model: nn.Module, frames: np.ndarray, goal: np.ndarray, batch: int = 8) -> np.ndarray:
-    """The checkpoint's PyTorch outputs, eval mode, float32."""
+def torch_reference(model: nn.Module, frames: np.ndarray, goal: np.ndarray, batch: int = 8,
+                    velocity: np.ndarray | None = None, contract: Contract | None = None) -> np.ndarray:
+    """The checkpoint's PyTorch outputs, eval mode, float32; a physical ``velocity`` is normalized with
+    ``contract``'s action limits, as training normalizes it."""
+    from export.contract import normalize_actions
+
     outs = []
     with torch.no_grad():
         for i in range(0, len(frames), batch):
-            outs.append(model(torch.from_numpy(frames[i : i + batch]), torch.from_numpy(goal[i : i + batch])).numpy())
+            args = [torch.from_numpy(frames[i : i + batch]), torch.from_numpy(goal[i : i + batch])]
+            if velocity is not None:
+                assert contract is not None
+                args.append(torch.from_numpy(normalize_actions(velocity[i : i + batch], contract.actions)))
+            outs.append(model(*args).numpy())
     return np.concatenate(outs)
 
 
@@ -181,7 +213,7 @@ class Checker:
     def __init__(self, model: nn.Module, contract: Contract, windows: Windows, threads: int = 1) -> None:
         self.model, self.contract, self.windows, self.threads = model, contract, windows, threads
         self.results = CheckResults()
-        self.ref = torch_reference(model, windows.frames, windows.goal)  # (N, τF, 2) PyTorch outputs
+        self.ref = torch_reference(model, windows.frames, windows.goal, velocity=windows.velocity, contract=contract)  # (N, τF, 2) PyTorch outputs
         self.fp32: np.ndarray | None = None  # policy.onnx outputs, once checked
         self._where = f"{len(windows)} {windows.split} windows"
         self.int8_stats: dict[str, float] = {}  # set by the int8 variant check
@@ -210,14 +242,15 @@ class Checker:
     def policy(self, path: Path) -> bool:
         """fp32 ``policy.onnx`` vs PyTorch (≤ 1e-4) and batch 5 vs 5 x batch 1 (≤ 1e-5)."""
         sess, w, c = self._session(path), self.windows, self.contract
-        self.fp32 = run_policy(sess, c, w.frames, w.goal)
+        self.fp32 = run_policy(sess, c, w.frames, w.goal, velocity=w.velocity)
         diff = np.abs(self.fp32 - self.ref).max()
         self.results.add("fp32 policy.onnx vs PyTorch (max abs)", diff, FP32_MAX_ABS, self._where)
         pick = np.arange(5) % len(w)  # five windows (repeated if the split has fewer)
-        five = run_policy(sess, c, w.frames[pick], w.goal[pick], batch=5)
-        ones = run_policy(sess, c, w.frames[pick], w.goal[pick], batch=1)
+        vel = None if w.velocity is None else w.velocity[pick]
+        five = run_policy(sess, c, w.frames[pick], w.goal[pick], batch=5, velocity=vel)
+        ones = run_policy(sess, c, w.frames[pick], w.goal[pick], batch=1, velocity=vel)
         self.results.add("dynamic batch 5 vs 1 (max abs)", np.abs(five - ones).max(), BATCH_MAX_ABS, "5 windows, per sample")
-        one = {c.io.frames_name: w.frames[:1], c.io.goal_name: w.goal[:1]}
+        one = w.feeds(c, slice(0, 1))
         self.results.variants["torch"] = accuracy(self.ref, w.actions)
         self.results.variants["fp32"] = {
             **accuracy(self.fp32, w.actions),
@@ -239,7 +272,7 @@ class Checker:
         from export.quantize import qdq_reference_session
 
         w = self.windows
-        qdq = run_policy(qdq_reference_session(path, self.threads), self.contract, w.frames, w.goal)
+        qdq = run_policy(qdq_reference_session(path, self.threads), self.contract, w.frames, w.goal, velocity=w.velocity)
         kernels = float(np.abs(out - qdq).max())
         scheme = float(np.abs(qdq - self.ref).max())
         self.int8_stats = {"max_abs_vs_qdq_reference": kernels, "qdq_reference_max_abs_vs_torch": scheme}
@@ -249,7 +282,7 @@ class Checker:
         """``encoder.onnx`` per frame then ``head.onnx`` vs ``policy.onnx`` (≤ 1e-5)."""
         assert self.fp32 is not None, "check the policy first"
         w = self.windows
-        out = run_streaming(self._session(encoder), self._session(head), self.contract, w.frames, w.goal)
+        out = run_streaming(self._session(encoder), self._session(head), self.contract, w.frames, w.goal, w.velocity)
         self.results.add(
             "streaming encoder+head vs policy.onnx (max abs)", np.abs(out - self.fp32).max(), STREAMING_MAX_ABS, self._where
         )
@@ -259,11 +292,11 @@ class Checker:
         """An edge variant vs PyTorch (max abs ≤ ``tolerance``), with its MSEs and its 5 s MSE vs fp32."""
         assert self.fp32 is not None, "check the policy first"
         sess, w, c = self._session(path), self.windows, self.contract
-        out = run_policy(sess, c, w.frames, w.goal)
+        out = run_policy(sess, c, w.frames, w.goal, velocity=w.velocity)
         diff = np.abs(out - self.ref).max()
         self.results.add(f"{name} policy vs PyTorch (max abs)", diff, tolerance, self._variant_detail(name, path, out))
         acc = accuracy(out, w.actions)
-        one = {c.io.frames_name: w.frames[:1], c.io.goal_name: w.goal[:1]}
+        one = w.feeds(c, slice(0, 1))
         self.results.variants[name] = {
             **acc,
             "max_abs_vs_torch": float(diff),

@@ -23,10 +23,14 @@ import numpy as np
 
 #: Bumped when a field changes meaning. Readers refuse versions they do not know.
 #: 2: the goal section names its definition (``planner`` …) and lookahead; a version-1 contract reads as ``paper``.
-CONTRACT_VERSION = 2
+#: 3: ``io.velocity_name``: the policy also takes the robot's odometry velocity over its history frames. Only a
+#: model with that input is written as version 3, so a service that knows version 2 still serves every other one.
+CONTRACT_VERSION = 3
+#: The version of a contract whose model takes images and a goal only.
+BASE_CONTRACT_VERSION = 2
 #: Every contract key in ONNX metadata starts with this prefix; other keys (sha256, metrics) may coexist.
 METADATA_PREFIX = "vanp.contract."
-SUPPORTED_VERSIONS = (1, 2)
+SUPPORTED_VERSIONS = (1, 2, 3)
 #: Local-goal definitions (docs/api.md, "What goal to send"): what the served model was trained to receive.
 GOAL_DEFINITIONS = ("planner", "path-distance", "paper", "reference")
 GOAL_NORMALIZATIONS = ("none", "unit")
@@ -160,6 +164,9 @@ class IOSpec:
     frame_name: str = "frame"  # encoder input (B, H, W, 3) uint8
     embeddings_name: str = "embeddings"  # encoder output (B, E); head input (B, τP, E)
     embed_dim: int = 512  # E, per-frame embedding size handed from encoder to head
+    # policy/head input (B, τP, 2) float32: the robot's odometry (v m/s, ω rad/s) over each history frame's
+    # period, oldest first (:func:`odometry_velocity`); None: the model takes no velocity (contract version 3).
+    velocity_name: str | None = None
 
 
 @dataclass(frozen=True)
@@ -171,7 +178,7 @@ class Contract:
     goal: GoalSpec = field(default_factory=GoalSpec)
     io: IOSpec = field(default_factory=IOSpec)
     model_name: str = "vanp"
-    version: int = CONTRACT_VERSION
+    version: int = BASE_CONTRACT_VERSION
 
     # ---- (de)serialization -------------------------------------------------------------------
 
@@ -180,6 +187,8 @@ class Contract:
         out: dict[str, Any] = json.loads(json.dumps(asdict(self)))
         if out["goal"]["chord_margin_m"] is None:  # optional: absent means the plain planner point
             del out["goal"]["chord_margin_m"]
+        if out["io"]["velocity_name"] is None:  # optional: absent means images and a goal only (version 2)
+            del out["io"]["velocity_name"]
         return out
 
     @classmethod
@@ -200,7 +209,18 @@ class Contract:
                 parts[key] = value
             else:
                 raise ContractError(f"unknown contract field {key!r} (contract version {version})")
+        if parts.get("io") is not None and parts["io"].velocity_name is not None and version < 3:
+            raise ContractError(f"io.velocity_name needs contract version 3, this one says {version}")
         return cls(**parts)
+
+    @property
+    def takes_velocity(self) -> bool:
+        """The policy's graphs take the robot's odometry velocity (``io.velocity_name``) besides frames and goal."""
+        return self.io.velocity_name is not None
+
+    def with_velocity(self, name: str = "velocity") -> Contract:
+        """Copy for a model that also takes the odometry velocity input ``name`` (contract version 3)."""
+        return replace(self, io=replace(self.io, velocity_name=name), version=CONTRACT_VERSION)
 
     def to_metadata(self) -> dict[str, str]:
         """Flat ``dict[str, str]`` for ONNX ``metadata_props``: ``vanp.contract.<section>.<field>`` -> JSON."""
@@ -574,6 +594,40 @@ def polar_goal(pose: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
     distance = np.hypot(fwd, left)
     bearing = np.where(distance > 0, np.arctan2(left, fwd), 0.0)
     return np.stack([distance, wrap_angle(bearing)], axis=-1).astype(np.float32)
+
+
+def odometry_velocity(poses: np.ndarray, dt: float) -> np.ndarray:
+    """(N, 3) consecutive odometry poses (x, y, yaw), ``dt`` s apart -> (N, 2) (v m/s, ω rad/s) over each period.
+
+    Row k is the motion from pose k-1 to pose k: its forward displacement in the frame of pose k-1 and its
+    (wrapped) heading change, each divided by ``dt``; row 0 (no earlier pose) is zero. A policy's ``velocity``
+    input is this over its τP history frames, as a robot computes it from its own odometry at the frame times.
+    """
+    p = np.asarray(poses, np.float64)
+    out = np.zeros((len(p), 2), np.float64)
+    if len(p) > 1:
+        d = np.diff(p, axis=0)  # (N-1, 3)
+        c, s = np.cos(p[:-1, 2]), np.sin(p[:-1, 2])
+        out[1:, 0] = (c * d[:, 0] + s * d[:, 1]) / dt
+        out[1:, 1] = wrap_angle(d[:, 2]) / dt
+    return out
+
+
+def window_velocity(poses: np.ndarray, n_frames: int, dt: float) -> np.ndarray:
+    """A policy's ``velocity`` input at t: (k, 3) odometry poses up to t, oldest first, ``dt`` apart -> (τP, 2).
+
+    ``k = τP + 1`` poses give every row its predecessor; fewer (k ≤ τP) are the whole run so far, its first pose the
+    start: that row, and the rows before the run began, are 0 (the robot was at rest).
+    """
+    p = np.asarray(poses, np.float64)
+    if not 1 <= len(p) <= n_frames + 1:
+        raise ValueError(f"window_velocity takes 1 to {n_frames + 1} poses, got {len(p)}")
+    vel = odometry_velocity(p, dt)
+    if len(p) == n_frames + 1:
+        vel = vel[1:]  # the oldest pose only gives the first kept row its predecessor
+    out = np.zeros((n_frames, 2))
+    out[n_frames - len(vel) :] = vel
+    return out
 
 
 def polar_to_xy(goal: np.ndarray) -> np.ndarray:

@@ -46,6 +46,7 @@ from export.contract import (
     REPORT_JSON,
     VARIANT_KEY,
     WEIGHTS_SHA256_KEY,
+    ActionSpec,
     Contract,
     cpu_class,
 )
@@ -136,6 +137,43 @@ class HeadGraph(nn.Module):
         return self.policy.decode(embeddings, goal)
 
 
+class _VelocityNormalizer(nn.Module):
+    """(B, τP, 2) physical (v m/s, ω rad/s) -> normalized as the actions are (``normalize_actions``), in the graph:
+    robots send their odometry in physical units."""
+
+    def __init__(self, actions: ActionSpec) -> None:
+        super().__init__()
+        lo = torch.tensor(actions.action_min, dtype=torch.float64)
+        hi = torch.tensor(actions.action_max, dtype=torch.float64)
+        self.register_buffer("scale", (2.0 / (hi - lo)).float())
+        self.register_buffer("offset", (-2.0 * lo / (hi - lo) - 1.0).float())
+
+    def forward(self, velocity: torch.Tensor) -> torch.Tensor:
+        return velocity * self.scale + self.offset
+
+
+class VelocityPolicyGraph(nn.Module):
+    """``policy.onnx`` of a velocity policy: frames + goal + (B, τP, 2) physical odometry velocity -> (B, τF, 2)."""
+
+    def __init__(self, policy: nn.Module, actions: ActionSpec) -> None:
+        super().__init__()
+        self.policy, self.norm = policy, _VelocityNormalizer(actions)
+
+    def forward(self, frames: torch.Tensor, goal: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
+        return self.policy(frames, goal, self.norm(velocity))
+
+
+class VelocityHeadGraph(nn.Module):
+    """``head.onnx`` of a velocity policy: embeddings + goal + (B, τP, 2) physical odometry velocity -> (B, τF, 2)."""
+
+    def __init__(self, policy: nn.Module, actions: ActionSpec) -> None:
+        super().__init__()
+        self.policy, self.norm = policy, _VelocityNormalizer(actions)
+
+    def forward(self, embeddings: torch.Tensor, goal: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
+        return self.policy.decode(embeddings, goal, self.norm(velocity))
+
+
 @contextlib.contextmanager
 def _restore_levels(loggers: list[logging.Logger], levels: list[int]) -> Any:
     try:
@@ -177,34 +215,46 @@ def export_onnx(
         program.save(str(path), external_data=False)
 
 
-def _examples(contract: Contract) -> tuple[torch.Tensor, torch.Tensor]:
+def _examples(contract: Contract) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     t, h, w = contract.input.n_frames, contract.input.height, contract.input.width
     gen = torch.Generator().manual_seed(0)
     # An example batch of 2: a batch of 1 would be specialised into the graph.
     frames = torch.randint(0, 256, (2, t, h, w, 3), dtype=torch.uint8, generator=gen)  # (B, τP, H, W, 3)
     goal = torch.tensor([[3.0, 0.2], [7.5, -1.0]], dtype=torch.float32)  # (B, 2)
-    return frames, goal
+    velocity = torch.rand((2, t, 2), generator=gen)  # (B, τP, 2) m/s, rad/s
+    return frames, goal, velocity
 
 
 def export_policy(model: nn.Module, contract: Contract, out_dir: Path) -> Path:
     """Write the fp32 ``policy.onnx`` of ``model`` (eval mode) into ``out_dir``."""
     io_ = contract.io
-    frames, goal = _examples(contract)
+    frames, goal, velocity = _examples(contract)
     path = out_dir / POLICY_FILE
     with torch.no_grad():
-        export_onnx(model, (frames, goal), path, [io_.frames_name, io_.goal_name], [io_.actions_name])
+        if contract.takes_velocity:
+            assert io_.velocity_name is not None
+            export_onnx(VelocityPolicyGraph(model, contract.actions), (frames, goal, velocity), path,
+                        [io_.frames_name, io_.goal_name, io_.velocity_name], [io_.actions_name])
+        else:
+            export_onnx(model, (frames, goal), path, [io_.frames_name, io_.goal_name], [io_.actions_name])
     return path
 
 
 def export_streaming_pair(model: nn.Module, contract: Contract, out_dir: Path) -> dict[str, Path]:
     """Write the fp32 streaming pair ``encoder.onnx`` / ``head.onnx`` into ``out_dir``."""
     io_ = contract.io
-    frames, goal = _examples(contract)
+    frames, goal, velocity = _examples(contract)
     paths = {"encoder": out_dir / ENCODER_FILE, "head": out_dir / HEAD_FILE}
     with torch.no_grad():
         export_onnx(EncoderGraph(model), (frames[:, 0],), paths["encoder"], [io_.frame_name], [io_.embeddings_name])
         emb = model.encode(frames.flatten(0, 1)).view(*frames.shape[:2], -1)  # (B*τP, E) -> (B, τP, E)
-        export_onnx(HeadGraph(model), (emb, goal), paths["head"], [io_.embeddings_name, io_.goal_name], [io_.actions_name])
+        if contract.takes_velocity:
+            assert io_.velocity_name is not None
+            export_onnx(VelocityHeadGraph(model, contract.actions), (emb, goal, velocity), paths["head"],
+                        [io_.embeddings_name, io_.goal_name, io_.velocity_name], [io_.actions_name])
+        else:
+            export_onnx(HeadGraph(model), (emb, goal), paths["head"], [io_.embeddings_name, io_.goal_name],
+                        [io_.actions_name])
     return paths
 
 

@@ -156,16 +156,10 @@ class _Reader:
     """onnxruntime CalibrationDataReader over calibration windows, a few windows per batch."""
 
     def __init__(self, windows: Windows | list[dict[str, np.ndarray]], contract: Contract, batch: int = 4) -> None:
-        io_ = contract.io
         if isinstance(windows, list):  # ready-made feeds, e.g. single frames for the streaming encoder.onnx
             self._items = iter(windows)
             return
-        self._items = iter(
-            [
-                {io_.frames_name: windows.frames[i : i + batch], io_.goal_name: windows.goal[i : i + batch]}
-                for i in range(0, len(windows), batch)
-            ]
-        )
+        self._items = iter([windows.feeds(contract, slice(i, i + batch)) for i in range(0, len(windows), batch)])
 
     def get_next(self) -> dict[str, np.ndarray] | None:
         return next(self._items, None)
@@ -190,6 +184,27 @@ def output_layers(model: onnx.ModelProto) -> list[str]:
             found.append(node.name)
             continue  # stop here: everything upstream may be quantized
         stack.extend(node.input)
+    return found
+
+
+def input_layers(model: onnx.ModelProto, name: str) -> list[str]:
+    """Names of the quantizable nodes (Conv/MatMul/Gemm) nearest the graph input ``name``: its first layers."""
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for i in node.input:
+            consumers.setdefault(i, []).append(node)
+    found: list[str] = []
+    seen: set[int] = set()
+    stack = [name]
+    while stack:
+        for node in consumers.get(stack.pop(), []):
+            if id(node) in seen:
+                continue
+            seen.add(id(node))
+            if node.op_type in INT8_OPS:
+                found.append(node.name)
+                continue  # stop here: everything downstream may be quantized
+            stack.extend(node.output)
     return found
 
 
@@ -441,6 +456,8 @@ def to_int8_static(
 
     pre = work_dir / f".{dst.stem}-pre.onnx"
     prep = prepare_for_int8(src, pre, fold=fold)
+    if contract.io.velocity_name is not None:  # the robot's odometry: its first layer stays float (docs/edge.md)
+        prep.keep_float.extend(input_layers(onnx.load(str(pre)), contract.io.velocity_name))
     options = {**int8_options(), "reduce_range": reduce_range}
     folded = prep.folded
     if folded is not None and folded.quantized:  # the centred pixels are the uint8 frames: scale 1, zero point z

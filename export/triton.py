@@ -165,6 +165,8 @@ def check_velocities(model_path: Path, contract: Contract, *, seed: int = 0, bat
         feeds[contract.io.frames_name] = rng.integers(0, 256, (batch, *contract.frames_shape), dtype=np.uint8)
     goal = np.stack([rng.uniform(0.5, contract.goal.max_distance, batch), rng.uniform(-np.pi, np.pi, batch)], -1)
     feeds[contract.io.goal_name] = goal.astype(np.float32)
+    if contract.io.velocity_name is not None:
+        feeds[contract.io.velocity_name] = rng.uniform(-0.5, 1.0, (batch, contract.input.n_frames, 2)).astype(np.float32)
     actions, vel = sess.run([contract.io.actions_name, VELOCITIES_NAME], feeds)
     return float(np.max(np.abs(vel - denormalize_actions(actions, contract.actions))))
 
@@ -295,6 +297,8 @@ def write_model_repository(
         if io.frames_name in graph_inputs:  # a goal-only baseline graph has no frames input
             inputs.append(_tensor(io.frames_name, "TYPE_UINT8", (T, H, W, C)))
         inputs.append(_tensor(io.goal_name, "TYPE_FP32", (2,)))
+        if io.velocity_name is not None:  # the robot's odometry over the τP frames (contract version 3)
+            inputs.append(_tensor(io.velocity_name, "TYPE_FP32", (T, 2)))
         outputs = [_tensor(io.actions_name, "TYPE_FP32", (horizon, 2)), _tensor(VELOCITIES_NAME, "TYPE_FP32", (horizon, 2))]
         if opts.backend == "onnxruntime":
             header = 'platform: "onnxruntime_onnx"'
@@ -328,6 +332,7 @@ def _write_raw(
         _tensor(IMAGES_NAME, "TYPE_STRING", (T,), optional=True),
         _tensor(RAW_FRAMES_NAME, "TYPE_UINT8", (T, -1, -1, -1), optional=True),
         _tensor(contract.io.goal_name, "TYPE_FP32", (2,)),
+        *([_tensor(contract.io.velocity_name, "TYPE_FP32", (T, 2))] if contract.io.velocity_name else []),
     ]
     raw_params = {**params, "max_pixels": str(opts.max_pixels)}
     (model_dir / "config.pbtxt").write_text(
@@ -360,6 +365,9 @@ def _readme(name: str, raw_name: str | None, contract: Contract) -> str:
         f"(B, {contract.actions.horizon}, 2) in [-1, 1] and `{VELOCITIES_NAME}` (B, {contract.actions.horizon}, 2) "
         f"(v m/s in [{lo[0]}, {hi[0]}], omega rad/s in [{lo[1]}, {hi[1]}]), {contract.dt} s apart.\n"
     )
+    if contract.io.velocity_name is not None:
+        text += (f"- both models also take `{contract.io.velocity_name}` float32 (B, {T}, 2): the robot's odometry "
+                 f"(v m/s, omega rad/s) over each frame's period, oldest first (vanp's docs/api.md).\n")
     if raw_name is None:
         return text
     return text + (

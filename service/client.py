@@ -103,14 +103,30 @@ def encode_frame(frame: Frame, quality: int = 90) -> bytes:
     return buf.getvalue()
 
 
-def predict_body(frames: Sequence[Frame], goal: tuple[float, float], request_id: str | None = None) -> dict[str, Any]:
-    """The ``/predict`` JSON body: base64 frames (oldest first) and the polar goal (distance m, bearing rad)."""
+def predict_body(frames: Sequence[Frame], goal: tuple[float, float], request_id: str | None = None,
+                 velocity: Sequence[Sequence[float]] | None = None) -> dict[str, Any]:
+    """The ``/predict`` JSON body: base64 frames (oldest first), the polar goal (distance m, bearing rad) and, for a
+    model that takes it, the robot's odometry velocity (τP [v m/s, ω rad/s] pairs, oldest first)."""
     body: dict[str, Any] = {
         "frames": [base64.b64encode(encode_frame(f)).decode("ascii") for f in frames],
         "goal": {"distance": float(goal[0]), "bearing": float(goal[1])},
     }
     if request_id is not None:
         body["request_id"] = request_id
+    if velocity is not None:
+        body["velocity"] = _velocity_list(velocity)
+    return body
+
+
+def _velocity_list(velocity: Sequence[Sequence[float]]) -> list[list[float]]:
+    return [[float(v), float(w)] for v, w in velocity]
+
+
+def goal_body(distance: float, bearing: float, velocity: Sequence[Sequence[float]] | None = None) -> dict[str, Any]:
+    """A goal message: ``{"distance", "bearing"}`` (+ ``"velocity"`` for a model that takes it)."""
+    body: dict[str, Any] = {"distance": float(distance), "bearing": float(bearing)}
+    if velocity is not None:
+        body["velocity"] = _velocity_list(velocity)
     return body
 
 
@@ -142,9 +158,10 @@ class HttpClient:
             kwargs["transport"] = transport
         self._http = httpx.Client(**kwargs)
 
-    def predict(self, frames: Sequence[Frame], goal: tuple[float, float], request_id: str | None = None) -> Trajectory:
-        """Frames (oldest first) + goal -> Trajectory; VanpError with the server's detail on 4xx/5xx."""
-        r = self._http.post("/predict", json=predict_body(frames, goal, request_id))
+    def predict(self, frames: Sequence[Frame], goal: tuple[float, float], request_id: str | None = None,
+                velocity: Sequence[Sequence[float]] | None = None) -> Trajectory:
+        """Frames (oldest first) + goal [+ velocity] -> Trajectory; VanpError with the server's detail on 4xx/5xx."""
+        r = self._http.post("/predict", json=predict_body(frames, goal, request_id, velocity))
         if r.status_code != 200:
             raise _error_of(r.content, r.status_code)
         return Trajectory.from_answer(r.json())
@@ -266,11 +283,11 @@ class ZenohClient:
         raise TimeoutError(f"no vanp node answered under {self.prefix!r} within {timeout:g} s")
 
     def predict(self, frames: Sequence[Frame], goal: tuple[float, float], request_id: str | None = None,
-                timeout: float = 10.0) -> Trajectory:
+                timeout: float = 10.0, velocity: Sequence[Sequence[float]] | None = None) -> Trajectory:
         """Query ``<prefix>/<robot>/predict``; VanpError on an error reply, TimeoutError when nobody answers."""
         import zenoh
 
-        payload = json.dumps(predict_body(frames, goal, request_id))
+        payload = json.dumps(predict_body(frames, goal, request_id, velocity))
         # MONOTONIC hands over the first replica's reply at once; the default consolidation would hold
         # it until every replica behind the router had answered (tests/docker/test_scaling.py).
         for reply in self.session.get(self.key("predict"), payload=payload, encoding=zenoh.Encoding.APPLICATION_JSON,
@@ -295,14 +312,15 @@ class ZenohClient:
         data = encode_frame(frame)
         self._put("camera", data, zenoh.Encoding.IMAGE_JPEG)
 
-    def send_goal(self, distance: float, bearing: float) -> None:
-        """The local goal (m, rad; robot frame) on ``<prefix>/<robot>/goal``; it holds until the next one."""
+    def send_goal(self, distance: float, bearing: float, velocity: Sequence[Sequence[float]] | None = None) -> None:
+        """The local goal (m, rad; robot frame) on ``<prefix>/<robot>/goal``; it holds until the next one. A model
+        that takes the robot's velocity needs it with every goal (τP [v, ω] pairs, oldest first): send one per slot."""
         import zenoh
 
-        self._put("goal", json.dumps({"distance": float(distance), "bearing": float(bearing)}).encode(),
-                  zenoh.Encoding.APPLICATION_JSON)
+        self._put("goal", json.dumps(goal_body(distance, bearing, velocity)).encode(), zenoh.Encoding.APPLICATION_JSON)
 
-    def set_goal(self, distance: float, bearing: float, timeout: float = 10.0) -> dict[str, Any]:
+    def set_goal(self, distance: float, bearing: float, timeout: float = 10.0,
+                 velocity: Sequence[Sequence[float]] | None = None) -> dict[str, Any]:
         """The local goal as a query on ``<prefix>/<robot>/goal``: returns once every node holds it.
 
         The reply is ``{"robot", "goal", "slot"}``; ``slot`` is not null when the goal answered a full
@@ -311,7 +329,7 @@ class ZenohClient:
         """
         import zenoh
 
-        body = json.dumps({"distance": float(distance), "bearing": float(bearing)})
+        body = json.dumps(goal_body(distance, bearing, velocity))
         acks = []
         for reply in self.session.get(self.key("goal"), payload=body, encoding=zenoh.Encoding.APPLICATION_JSON,
                                       timeout=timeout, target=zenoh.QueryTarget.ALL):

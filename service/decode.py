@@ -213,6 +213,33 @@ def validate_goal(distance: Any, bearing: Any, contract: Contract, field: str = 
     return np.asarray([values["distance"], values["bearing"]], np.float32)
 
 
+#: Largest |v| (m/s) or |ω| (rad/s) a velocity input may carry: far beyond any ground robot, so only garbage is refused.
+MAX_VELOCITY = 100.0
+
+
+def validate_velocity(value: Any, contract: Contract, field: str = "velocity") -> np.ndarray | None:
+    """The robot's odometry velocity for a model that takes it -> (τP, 2) float32; None for one that does not (a
+    velocity sent to it anyway is ignored). InputError names ``velocity`` (or ``velocity[i]``) and the expectation."""
+    if not contract.takes_velocity:
+        return None
+    n = contract.input.n_frames
+    expect = f"{n} [v m/s, ω rad/s] pairs, oldest first: the odometry over each frame's period"
+    if value is None:
+        raise InputError(field, f"this model takes the robot's velocity: {expect}")
+    if not isinstance(value, list | tuple) or len(value) != n:
+        got = f"{len(value)} entries" if isinstance(value, list | tuple) else type(value).__name__
+        raise InputError(field, f"expected {expect}, got {got}")
+    out = np.empty((n, 2), np.float32)
+    for i, pair in enumerate(value):
+        if not isinstance(pair, list | tuple) or len(pair) != 2:
+            raise InputError(f"{field}[{i}]", "expected a [v m/s, ω rad/s] pair")
+        for j, x in enumerate(pair):
+            if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) or abs(x) > MAX_VELOCITY:
+                raise InputError(f"{field}[{i}]", f"expected finite numbers within ±{MAX_VELOCITY:g}, got {pair!r}")
+            out[i, j] = x
+    return out
+
+
 def decode_base64(text: str, field: str, max_bytes: int) -> bytes:
     """Standard base64 (optionally a ``data:image/...;base64,`` URL) -> bytes, with a size limit."""
     if text.startswith("data:"):
@@ -230,12 +257,13 @@ def decode_base64(text: str, field: str, max_bytes: int) -> bytes:
 
 def inputs_from_parts(
     images: Sequence[bytes], distance: Any, bearing: Any, request_id: str | None, contract: Contract, *,
-    max_pixels: int = DEFAULT_MAX_PIXELS,
+    max_pixels: int = DEFAULT_MAX_PIXELS, velocity: Any = None,
 ) -> PredictInputs:
     """Already separated parts (multipart files and fields) -> PredictInputs; InputError names the field."""
     goal = validate_goal(distance, bearing, contract)
+    vel = validate_velocity(velocity, contract)
     frames = decode_frames(images, contract, max_pixels=max_pixels)
-    return PredictInputs(frames=frames, goal=goal, request_id=request_id)
+    return PredictInputs(frames=frames, goal=goal, request_id=request_id, velocity=vel)
 
 
 def parse_predict_json(
@@ -259,6 +287,7 @@ def parse_predict_json(
     if len(request.frames) != n:
         raise InputError("frames", f"expected exactly {n} frames (oldest first), got {len(request.frames)}")
     goal = validate_goal(request.goal.distance, request.goal.bearing, contract)
+    vel = validate_velocity(request.velocity, contract)
     raw = [decode_base64(s, f"frames[{i}]", max_image_bytes) for i, s in enumerate(request.frames)]
     frames = decode_frames(raw, contract, max_pixels=max_pixels)
-    return PredictInputs(frames=frames, goal=goal, request_id=request.request_id)
+    return PredictInputs(frames=frames, goal=goal, request_id=request.request_id, velocity=vel)

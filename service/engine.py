@@ -147,11 +147,12 @@ class Engine:
         io = contract.io
         if io.actions_name not in {o.name for o in policy.get_outputs()}:
             raise ContractRefused(f"policy graph has no output {io.actions_name!r} named by its contract")
-        missing = self._policy_inputs - {io.frames_name, io.goal_name}
-        if missing or io.goal_name not in self._policy_inputs:
+        named = {io.frames_name, io.goal_name} | ({io.velocity_name} if io.velocity_name else set())
+        missing = self._policy_inputs - named
+        if missing or io.goal_name not in self._policy_inputs or (
+                io.velocity_name is not None and io.velocity_name not in self._policy_inputs):
             raise ContractRefused(
-                f"policy graph inputs {sorted(self._policy_inputs)} do not match the contract's "
-                f"{io.frames_name!r} and {io.goal_name!r}"
+                f"policy graph inputs {sorted(self._policy_inputs)} do not match the contract's {sorted(named)}"
             )
         #: Largest batch one ``run`` accepts (None = any).
         self.max_batch = _batch_dim(policy)
@@ -210,10 +211,11 @@ class Engine:
                 continue
             frames = np.zeros((b, *c.frames_shape), np.uint8)  # (B, τP, H, W, 3)
             goal = np.tile(np.asarray([[1.0, 0.0]], np.float32), (b, 1))  # (B, 2)
-            self.predict(frames, goal)
+            velocity = self._dummy_velocity(b)
+            self.predict(frames, goal, velocity)
             if self.has_streaming:
                 emb = self.encode(frames[:, 0])  # (B, E)
-                self.decode(np.repeat(emb[:, None], c.input.n_frames, axis=1), goal)  # (B, τP, E)
+                self.decode(np.repeat(emb[:, None], c.input.n_frames, axis=1), goal, velocity)  # (B, τP, E)
         self.warmup_seconds = time.perf_counter() - t0
         return self.warmup_seconds
 
@@ -227,9 +229,13 @@ class Engine:
 
         def run(b: int) -> object:
             frames = np.zeros((b, *c.frames_shape), np.uint8)  # (B, τP, H, W, 3)
-            return self.predict(frames, np.tile(np.asarray([[1.0, 0.0]], np.float32), (b, 1)))
+            return self.predict(frames, np.tile(np.asarray([[1.0, 0.0]], np.float32), (b, 1)), self._dummy_velocity(b))
 
         return tune_batch_size(run, max_batch, **timing)
+
+    def _dummy_velocity(self, batch: int) -> np.ndarray | None:
+        """(B, τP, 2) zeros (a robot at rest) for a model that takes a velocity, else None."""
+        return np.zeros((batch, self.contract.input.n_frames, 2), np.float32) if self.contract.takes_velocity else None
 
     # ---- inference (numpy in, numpy out) -------------------------------------------------------
 
@@ -245,12 +251,26 @@ class Engine:
             raise ValueError(f"goal must be ({batch}, 2) float32 (distance m, bearing rad), got {g.shape}")
         return np.ascontiguousarray(g)
 
-    def predict(self, frames: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """(B, τP, H, W, 3) uint8 + (B, 2) float32 -> (B, τF, 2) normalized actions."""
+    def _velocity_feed(self, velocity: np.ndarray | None, batch: int) -> dict[str, np.ndarray]:
+        """The velocity input for a model that takes it ({} for one that does not: a velocity sent anyway is unused)."""
+        name = self.contract.io.velocity_name
+        if name is None:
+            return {}
+        n = self.contract.input.n_frames
+        if velocity is None:
+            raise ValueError(f"velocity is required by this model: ({batch}, {n}, 2) float32 odometry (v m/s, ω rad/s)")
+        v = np.asarray(velocity, np.float32)
+        if v.shape != (batch, n, 2):
+            raise ValueError(f"velocity must be ({batch}, {n}, 2) float32 (v m/s, ω rad/s), got {v.shape}")
+        return {name: np.ascontiguousarray(v)}
+
+    def predict(self, frames: np.ndarray, goal: np.ndarray, velocity: np.ndarray | None = None) -> np.ndarray:
+        """(B, τP, H, W, 3) uint8 + (B, 2) float32 [+ (B, τP, 2) float32 odometry velocity, for a model that takes
+        it] -> (B, τF, 2) normalized actions."""
         c = self.contract
         frames = self._check_frames(frames, c.frames_shape, "frames")
         goal = self._check_goal(goal, frames.shape[0])
-        feeds = {c.io.goal_name: goal}
+        feeds = {c.io.goal_name: goal, **self._velocity_feed(velocity, frames.shape[0])}
         if c.io.frames_name in self._policy_inputs:  # a goal-only baseline graph may have no frames input
             feeds[c.io.frames_name] = frames
         if self.max_batch is None or frames.shape[0] <= self.max_batch:
@@ -272,8 +292,8 @@ class Engine:
         (out,) = self.encoder_session.run([c.io.embeddings_name], {c.io.frame_name: frames})
         return np.asarray(out, np.float32)
 
-    def decode(self, embeddings: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """(B, τP, E) embeddings + (B, 2) goal -> (B, τF, 2) normalized actions (head.onnx)."""
+    def decode(self, embeddings: np.ndarray, goal: np.ndarray, velocity: np.ndarray | None = None) -> np.ndarray:
+        """(B, τP, E) embeddings + (B, 2) goal [+ (B, τP, 2) velocity] -> (B, τF, 2) normalized actions (head.onnx)."""
         if self.head_session is None:
             raise RuntimeError(f"model {self.path} has no {ENCODER_FILE}/{HEAD_FILE}; streaming is unavailable")
         c = self.contract
@@ -281,7 +301,8 @@ class Engine:
         if emb.ndim != 3 or emb.shape[1] != c.input.n_frames:
             raise ValueError(f"embeddings must be (B, {c.input.n_frames}, E), got {emb.shape}")
         goal = self._check_goal(goal, emb.shape[0])
-        (out,) = self.head_session.run([c.io.actions_name], {c.io.embeddings_name: emb, c.io.goal_name: goal})
+        feeds = {c.io.embeddings_name: emb, c.io.goal_name: goal, **self._velocity_feed(velocity, emb.shape[0])}
+        (out,) = self.head_session.run([c.io.actions_name], feeds)
         return np.asarray(out, np.float32)
 
     # ---- units and provenance ------------------------------------------------------------------

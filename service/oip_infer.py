@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from export.contract import Contract, ContractError, crop_resize
-from service.decode import decode_image, validate_goal
+from service.decode import decode_image, validate_goal, validate_velocity
 from service.errors import ApiError, InputError
 from service.predict import BatchResult, Predictor
 from service.settings import Settings
@@ -97,6 +97,7 @@ class Decoded:
 
     frames: np.ndarray  # (B, τP, H, W, 3) uint8 in the model's geometry
     goal: np.ndarray  # (B, 2) float32
+    velocity: np.ndarray | None = None  # (B, τP, 2) float32 odometry, for a model that takes it
 
 
 def served_models(predictor: Predictor) -> dict[str, ServedModel]:
@@ -106,11 +107,14 @@ def served_models(predictor: Predictor) -> dict[str, ServedModel]:
     name, version = eng.model_info.name, eng.model_info.version
     n = c.input.n_frames
     goal = TensorSpec(c.io.goal_name, "FP32", (-1, 2))
+    # A velocity model's third input (physical odometry, oldest first), required like the goal.
+    extra = (TensorSpec(c.io.velocity_name, "FP32", (-1, n, 2)),) if c.io.velocity_name else ()
     outs = (TensorSpec(c.io.actions_name, "FP32", (-1, c.actions.horizon, 2)),
             TensorSpec(VELOCITIES_NAME, "FP32", (-1, c.actions.horizon, 2)))
-    tensor = ServedModel(name, version, False, (TensorSpec(c.io.frames_name, "UINT8", (-1, *c.frames_shape)), goal), outs)
+    tensor = ServedModel(name, version, False,
+                         (TensorSpec(c.io.frames_name, "UINT8", (-1, *c.frames_shape)), goal, *extra), outs)
     raw_inputs = (TensorSpec(IMAGES_NAME, "BYTES", (-1, n), optional=True),
-                  TensorSpec(c.io.frames_name, "UINT8", (-1, n, -1, -1, -1), optional=True), goal)
+                  TensorSpec(c.io.frames_name, "UINT8", (-1, n, -1, -1, -1), optional=True), goal, *extra)
     raw = ServedModel(name + RAW_SUFFIX, version, True, raw_inputs, outs)
     return {tensor.name: tensor, raw.name: raw}
 
@@ -283,9 +287,16 @@ def prepare(model: ServedModel, arrays: dict[str, np.ndarray], contract: Contrac
     try:
         goal = np.stack([validate_goal(float(d), float(b), contract, field=f"{io.goal_name}[{i}]")
                          for i, (d, b) in enumerate(goal_in)])  # (B, 2)
+        velocity = None
+        if io.velocity_name is not None:
+            vel_in = arrays[io.velocity_name]  # (B, τP, 2): shape checked against the served model's spec
+            if vel_in.shape[0] != frames.shape[0]:
+                raise _bad("inputs", f"{field} has batch {frames.shape[0]} but {io.velocity_name} has {vel_in.shape[0]}")
+            velocity = np.stack([validate_velocity(v.tolist(), contract, f"{io.velocity_name}[{i}]")
+                                 for i, v in enumerate(vel_in)])  # (B, τP, 2)
     except InputError as exc:
         raise ApiError(400, str(exc), field=exc.field) from None
-    return Decoded(frames=frames, goal=goal)
+    return Decoded(frames=frames, goal=goal, velocity=velocity)
 
 
 def _raw_frames(raw: np.ndarray, field: str, contract: Contract, settings: Settings) -> np.ndarray:
@@ -325,7 +336,8 @@ def submit(predictor: Predictor, decoded: Decoded) -> list[Future[BatchResult]]:
     futures: list[Future[BatchResult]] = []
     try:
         for i in range(decoded.frames.shape[0]):
-            futures.append(predictor.batcher.submit(decoded.frames[i], decoded.goal[i]))
+            vel = None if decoded.velocity is None else decoded.velocity[i]
+            futures.append(predictor.batcher.submit(decoded.frames[i], decoded.goal[i], vel))
     except RuntimeError as exc:  # the batcher is closed: the server is stopping
         for f in futures:
             f.cancel()

@@ -68,6 +68,9 @@ def request_body(n_frames: int | None, settings: Settings) -> dict[str, Any]:
             "bearing": {"type": "number", "minimum": -3.141593, "maximum": 3.141593,
                         "description": "goal bearing, rad (CCW positive)"},
             "request_id": {"type": "string", "maxLength": MAX_REQUEST_ID},
+            "velocity": {"type": "string", "contentMediaType": "application/json",
+                         "description": "JSON list of τP [v m/s, ω rad/s] odometry pairs, oldest first (a model whose "
+                                        "contract names io.velocity_name needs it; others ignore it)"},
         },
         "description": (f"fields {', '.join(FORM_FIELDS)} only; each non-file field at most {MAX_FORM_FIELD_BYTES} "
                         f"bytes; the whole body at most {settings.max_body_bytes} bytes"),

@@ -134,11 +134,12 @@ class Predictor:
         return parse_predict_json(body, self.contract, max_pixels=s.max_image_pixels,
                                   max_image_bytes=s.max_image_bytes)
 
-    def decode_parts(self, images: Sequence[bytes], distance: Any, bearing: Any, request_id: str | None
-                     ) -> PredictInputs:
-        """Multipart parts (τP image files, goal fields) -> inputs (InputError names the field)."""
+    def decode_parts(self, images: Sequence[bytes], distance: Any, bearing: Any, request_id: str | None,
+                     velocity: Any = None) -> PredictInputs:
+        """Multipart parts (τP image files, goal fields, the velocity as parsed JSON) -> inputs (InputError names
+        the field)."""
         return inputs_from_parts(images, distance, bearing, request_id, self.contract,
-                                 max_pixels=self.settings.max_image_pixels)
+                                 max_pixels=self.settings.max_image_pixels, velocity=velocity)
 
     def decode_goal(self, distance: Any, bearing: Any) -> np.ndarray:
         """A goal's two fields -> (2,) float32 (InputError names ``goal.distance`` / ``goal.bearing``)."""
@@ -152,13 +153,13 @@ class Predictor:
         decoding = time.perf_counter()
         inputs = parse()
         decoded = time.perf_counter()
-        return inputs, decoding, decoded, self.batcher.run_if_idle(inputs.frames, inputs.goal)
+        return inputs, decoding, decoded, self.batcher.run_if_idle(inputs.frames, inputs.goal, inputs.velocity)
 
     def answer(self, parse: Callable[[], PredictInputs], arrived: float | None = None) -> dict[str, Any]:
         """Blocking: decode (``parse``), infer, encode; ``arrived`` (perf_counter) starts ``timing_ms.total``."""
         inputs, decoding, decoded, result = self._decode_then_run_if_idle(parse)
         if result is None:
-            result = self.batcher.submit(inputs.frames, inputs.goal).result()
+            result = self.batcher.submit(inputs.frames, inputs.goal, inputs.velocity).result()
         return self._encode(inputs, result, decoding if arrived is None else arrived, decoding, decoded)
 
     def answer_json(self, body: bytes | None, arrived: float | None = None) -> dict[str, Any]:
@@ -172,12 +173,12 @@ class Predictor:
         inputs, decoding, decoded, result = await anyio.to_thread.run_sync(
             self._decode_then_run_if_idle, parse, limiter=limiter)
         if result is None:
-            result = await asyncio.wrap_future(self.batcher.submit(inputs.frames, inputs.goal))
+            result = await asyncio.wrap_future(self.batcher.submit(inputs.frames, inputs.goal, inputs.velocity))
         return self._encode(inputs, result, arrived, decoding, decoded)
 
-    async def infer_async(self, frames: np.ndarray, goal: np.ndarray) -> BatchResult:
-        """One sample, (τP, H, W, 3) uint8 + (2,) float32, through the batcher (OIP's already decoded tensors)."""
-        return await asyncio.wrap_future(self.batcher.submit(frames, goal))
+    async def infer_async(self, frames: np.ndarray, goal: np.ndarray, velocity: np.ndarray | None = None) -> BatchResult:
+        """One sample, (τP, H, W, 3) uint8 + (2,) float32 [+ (τP, 2)], through the batcher (OIP's decoded tensors)."""
+        return await asyncio.wrap_future(self.batcher.submit(frames, goal, velocity))
 
     def _encode(self, inputs: PredictInputs, result: BatchResult, arrived: float, decoding: float,
                 decoded: float) -> dict[str, Any]:
@@ -207,17 +208,19 @@ class _Item:
     goal: np.ndarray  # (2,) float32
     future: Future[BatchResult]
     enqueued: float
+    velocity: np.ndarray | None = None  # (τP, 2) float32 odometry, for a model that takes it
 
 
 _STOP = object()
 
 
 class MicroBatcher:
-    """Coalesces single requests into batches for ``run_batch(frames (B, τP, H, W, 3), goal (B, 2)) -> (B, τF, 2)``."""
+    """Coalesces single requests into batches for ``run_batch(frames (B, τP, H, W, 3), goal (B, 2)) -> (B, τF, 2)``
+    (``run_batch(frames, goal, velocity (B, τP, 2))`` when the samples carry the robot's velocity)."""
 
     def __init__(
         self,
-        run_batch: Callable[[np.ndarray, np.ndarray], np.ndarray],
+        run_batch: Callable[..., np.ndarray],
         *,
         max_batch: int = 8,
         max_wait_s: float = 0.001,
@@ -243,8 +246,9 @@ class MicroBatcher:
         for t in self._threads:
             t.start()
 
-    def submit(self, frames: np.ndarray, goal: np.ndarray) -> Future[BatchResult]:
-        """Queue one sample, (τP, H, W, 3) uint8 + (2,) float32; the future resolves to its BatchResult.
+    def submit(self, frames: np.ndarray, goal: np.ndarray, velocity: np.ndarray | None = None) -> Future[BatchResult]:
+        """Queue one sample, (τP, H, W, 3) uint8 + (2,) float32 [+ (τP, 2) float32 velocity]; the future resolves to
+        its BatchResult.
 
         After :meth:`close` (a hot reload retired this model while the request was on its way) the
         sample still runs on this batcher's model, alone on a thread of its own: a request finishes on
@@ -252,7 +256,7 @@ class MicroBatcher:
         """
         if self._queue.qsize() >= self.max_queue:
             raise QueueFullError(f"{self.max_queue} requests already waiting")
-        item = _Item(frames, goal, Future(), time.perf_counter())
+        item = _Item(frames, goal, Future(), time.perf_counter(), velocity)
         with self._lock:  # never queued behind the stop sentinels, where no worker would take it
             late = self._closed
             if not late:
@@ -263,7 +267,7 @@ class MicroBatcher:
             self.metrics.queue_depth.set(self._queue.qsize())
         return item.future
 
-    def run_if_idle(self, frames: np.ndarray, goal: np.ndarray) -> BatchResult | None:
+    def run_if_idle(self, frames: np.ndarray, goal: np.ndarray, velocity: np.ndarray | None = None) -> BatchResult | None:
         """Run one sample in the caller's thread if nothing is queued and a run slot is free, else None.
 
         None means "submit it": a run is in progress (requests that arrive meanwhile batch up behind it)
@@ -273,7 +277,7 @@ class MicroBatcher:
             return None
         if not self._slots.acquire(blocking=False):
             return None
-        item = _Item(frames, goal, Future(), time.perf_counter())
+        item = _Item(frames, goal, Future(), time.perf_counter(), velocity)
         item.future.set_running_or_notify_cancel()
         try:
             self._run([item])
@@ -335,7 +339,10 @@ class MicroBatcher:
         try:
             frames = np.stack([it.frames for it in batch])  # (B, τP, H, W, 3)
             goal = np.stack([it.goal for it in batch]).astype(np.float32)  # (B, 2)
-            out = self.run_batch(frames, goal)  # (B, τF, 2)
+            if batch[0].velocity is None:  # one model per batcher: every sample carries a velocity or none does
+                out = self.run_batch(frames, goal)  # (B, τF, 2)
+            else:
+                out = self.run_batch(frames, goal, np.stack([it.velocity for it in batch]).astype(np.float32))
         except Exception as exc:  # resolve every waiter; the caller decides what status it is
             log.exception("inference failed for a batch of %d", len(batch))
             for it in batch:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import hmac
+import json
 import time
 from collections.abc import Callable
 from typing import Annotated, Any
@@ -35,7 +36,7 @@ from service.settings import Settings
 from service.state import ServiceState
 
 #: Form fields of a multipart ``/predict`` (besides τP ``frames`` files).
-FORM_FIELDS = ("frames", "distance", "bearing", "request_id")
+FORM_FIELDS = ("frames", "distance", "bearing", "request_id", "velocity")
 #: Size of one non-file multipart field (a number or a request id): anything larger is not one.
 MAX_FORM_FIELD_BYTES = 64 * 1024
 
@@ -149,7 +150,7 @@ async def _read_multipart(request: Request, predictor: Predictor, settings: Sett
     try:
         unknown = sorted(set(form.keys()) - set(FORM_FIELDS))
         if unknown:
-            raise InputError(unknown[0], "unknown form field (expected frames, distance, bearing, request_id)")
+            raise InputError(unknown[0], "unknown form field (expected frames, distance, bearing, request_id, velocity)")
         for name in ("distance", "bearing"):
             if name not in form:
                 raise InputError(name, "required form field is missing")
@@ -172,9 +173,22 @@ async def _read_multipart(request: Request, predictor: Predictor, settings: Sett
             raise InputError("request_id", f"expected a string of at most {MAX_REQUEST_ID} characters")
         distance, bearing = form["distance"], form["bearing"]
         predictor.decode_goal(distance, bearing)  # refuse a bad goal before decoding any image
+        velocity = _form_velocity(form.get("velocity"))
     finally:
         await form.close()
-    return functools.partial(predictor.decode_parts, raw, distance, bearing, request_id)
+    return functools.partial(predictor.decode_parts, raw, distance, bearing, request_id, velocity)
+
+
+def _form_velocity(value: Any) -> Any:
+    """The optional ``velocity`` form field: a JSON list of [v, ω] pairs (validated with the JSON body's rule)."""
+    if value is None:
+        return None
+    if not isinstance(value, str):
+        raise InputError("velocity", "expected a JSON list of [v, ω] pairs, got a file")
+    try:
+        return json.loads(value)
+    except ValueError:
+        raise InputError("velocity", "expected a JSON list of [v, ω] pairs, e.g. [[0.5, 0.1], ...]") from None
 
 
 __all__ = ["ErrorResponse", "ReadyDep", "StateDep", "auth", "router"]

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat
 
 from export.contract import ModelInfo
 
@@ -48,6 +48,12 @@ class PredictRequest(BaseModel):
     frames: list[str] = Field(description="τP base64-encoded JPEG/PNG images, oldest first (data: URLs accepted)")
     goal: Goal
     request_id: str | None = Field(default=None, max_length=MAX_REQUEST_ID, description="echoed back in the answer")
+    velocity: list[list[StrictFloat]] | None = Field(
+        default=None,
+        description="τP [v m/s, ω rad/s] pairs, oldest first: the robot's odometry over each frame's period (its "
+                    "forward displacement and heading change since the frame before, divided by dt). Required by a "
+                    "model whose contract names io.velocity_name; other models ignore it",
+    )
 
 
 class PredictResponse(BaseModel):
@@ -129,3 +135,4 @@ class PredictInputs:
     frames: np.ndarray  # (τP, H, W, 3) uint8
     goal: np.ndarray  # (2,) float32 (distance m, bearing rad)
     request_id: str | None = None
+    velocity: np.ndarray | None = None  # (τP, 2) float32 (v m/s, ω rad/s), for a model that takes it

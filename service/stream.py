@@ -58,6 +58,7 @@ class GoalEvent:
     robot: str
     goal: np.ndarray  # (2,) float32 (distance m, bearing rad)
     ack: Any = None  # opaque: whom to acknowledge once the goal is in (a Zenoh query), passed back in StepResult.acks
+    velocity: np.ndarray | None = None  # (τP, 2) float32 odometry, for a model that takes it (holds with the goal)
 
 
 @dataclass
@@ -250,8 +251,11 @@ class StreamProcessor:
         if due:
             emb = np.stack([d[3] for d in due])  # (D, τP, E)
             goals = np.stack([d[4] for d in due]).astype(np.float32)  # (D, 2)
+            # A velocity model's goals all carry one (the parser refuses a goal without): (D, τP, 2), else none.
+            vel = np.stack([d[6] for d in due]).astype(np.float32) if due[0][6] is not None else None
             actions = np.concatenate(
-                [decode(emb[s : s + self.max_batch], goals[s : s + self.max_batch])
+                [decode(emb[s : s + self.max_batch], goals[s : s + self.max_batch]) if vel is None else
+                 decode(emb[s : s + self.max_batch], goals[s : s + self.max_batch], vel[s : s + self.max_batch])
                  for s in range(0, len(due), self.max_batch)]
             )  # (D, τF, 2)
             t_done = time.perf_counter()
@@ -263,24 +267,25 @@ class StreamProcessor:
                 "batch_frames": float(len(prep.taken)),
                 "batch_decisions": float(len(due)),
             }
-            for (robot, slot, stamp, _, _, held), act in zip(due, actions, strict=True):
+            for (robot, slot, stamp, _, _, held, _), act in zip(due, actions, strict=True):
                 result.decisions.append(Decision(robot, slot, stamp, act, held, dict(timing)))
         return result
 
     def _push(self, prep: Prepared, embeddings: np.ndarray, result: StepResult
-              ) -> list[tuple[str, int, float, np.ndarray, np.ndarray, int]]:
-        """Goals and embeddings into the windows, in arrival order -> due (robot, slot, stamp, window, goal, held).
+              ) -> list[tuple[str, int, float, np.ndarray, np.ndarray, int, np.ndarray | None]]:
+        """Goals and embeddings into the windows, in arrival order -> due (robot, slot, stamp, window, goal, held,
+        velocity).
 
         A full window whose newest slot went unanswered for want of a goal is answered once by the
         goal that comes next (a lockstep robot sends no further frame), at the end of the step unless
         a newer frame of the robot in the same step is answered anyway.
         """
-        due: list[tuple[str, int, float, np.ndarray, np.ndarray, int]] = []
+        due: list[tuple[str, int, float, np.ndarray, np.ndarray, int, np.ndarray | None]] = []
         waiting: dict[str, RobotWindow] = {}  # robots whose goal came to a window that waited for one
 
         def decide(robot: str, win: RobotWindow) -> None:
             assert win.goal is not None
-            due.append((robot, win.last_slot, win.last_stamp, win.window(), win.goal, win.held))
+            due.append((robot, win.last_slot, win.last_stamp, win.window(), win.goal, win.held, win.velocity))
             win.held, win.waiting = 0, False
 
         for _, index, ev in prep.order:
@@ -288,7 +293,7 @@ class StreamProcessor:
             if win is None:  # forgotten meanwhile
                 continue
             if isinstance(ev, GoalEvent):
-                win.goal, win.warned_no_goal = ev.goal, False
+                win.goal, win.velocity, win.warned_no_goal = ev.goal, ev.velocity, False
                 if win.waiting and win.full:
                     waiting[ev.robot] = win
                 if ev.ack is not None:

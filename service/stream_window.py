@@ -28,6 +28,7 @@ class RobotWindow:
         self.held = 0
         self.last_arrival: float | None = None
         self.goal: np.ndarray | None = None
+        self.velocity: np.ndarray | None = None  # (τP, 2), sent with the goal to a model that takes it
         self.stale = False
         self.warned_no_goal = False
         self.waiting = False  # the newest slot went unanswered for want of a goal: the first goal answers it

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 
 from service import ros2
-from service.decode import decode_image, validate_goal
+from service.decode import decode_image, validate_goal, validate_velocity
 from service.errors import InputError
 from service.predict import encode_answer, stop_answer
 from service.stream import (
@@ -177,14 +177,18 @@ class StreamWorker:
         if raw.ros2 or ros2.is_cdr(raw.payload):
             goal_msg = ros2.decode_goal(raw.payload, self.zs.ros2_frame_id,
                                         msgtype=m.goal_msgtype(raw.key) if m is not None else None)
-            return GoalEvent(raw.robot, validate_goal(float(goal_msg.goal[0]), float(goal_msg.goal[1]), self.contract))
+            # A ROS 2 goal message carries no velocity: a model that takes one refuses it (validate_velocity).
+            return GoalEvent(raw.robot, validate_goal(float(goal_msg.goal[0]), float(goal_msg.goal[1]), self.contract),
+                             velocity=validate_velocity(None, self.contract, "goal.velocity"))
         try:
             body = json.loads(raw.payload)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise InputError("goal", f"not valid JSON ({exc}); expected {{\"distance\": m, \"bearing\": rad}}") from None
-        if not isinstance(body, dict) or set(body) != {"distance", "bearing"}:
-            raise InputError("goal", "expected a JSON object {\"distance\": m, \"bearing\": rad}")
-        return GoalEvent(raw.robot, validate_goal(body["distance"], body["bearing"], self.contract))
+        if not isinstance(body, dict) or not {"distance", "bearing"} <= set(body) <= {"distance", "bearing", "velocity"}:
+            raise InputError("goal", "expected a JSON object {\"distance\": m, \"bearing\": rad} (with \"velocity\": "
+                                     "[[v, ω], ...] for a model that takes it)")
+        return GoalEvent(raw.robot, validate_goal(body["distance"], body["bearing"], self.contract),
+                         velocity=validate_velocity(body.get("velocity"), self.contract, "goal.velocity"))
 
     def prepare(self, batch: list[Raw]) -> Prepared:
         """Shed late frames, parse, then claim slots and decode (the decode thread's half of a step)."""

@@ -10,6 +10,8 @@ and Zenoh tests:
 - ``tiny_artifact``: the exported directory (``policy.onnx``, ``encoder.onnx``, ``head.onnx``,
   ``policy.fp16.onnx``, ``report.json``, ``report.md``), all checks passed: only what every CPU
   reproduces, so no test that needs an artifact hinges on int8 kernels;
+- ``tiny_velocity_artifact``: the same tiny policy with the robot's odometry velocity as a third input
+  (``velocity_input``, as the default model takes it), exported fp32 + streaming pair;
 - ``tiny_int8_artifact``: the same checkpoint exported with ``policy.int8.onnx`` too, for the int8
   tests alone (tests/export/test_int8.py), which fail by themselves when int8 is wrong.
 
@@ -54,6 +56,21 @@ def tiny_artifact(tiny_policy_checkpoint: Path, tiny_artifact_data: Path, tmp_pa
     out = tmp_path_factory.mktemp("export-artifact") / "tiny"
     export_artifact(tiny_policy_checkpoint, tiny_artifact_data, out, fp16=True, int8=False, n_check=16)
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_velocity_artifact(tiny_artifact_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny policy with the robot's odometry velocity as a third input (``velocity_input``, as the default
+    model), trained the same way and exported (fp32 and the streaming pair; contract version 3)."""
+    pytest.importorskip("torch")
+    from export.onnx_export import export_artifact
+    from tests.artifacts.regenerate import TINY_POLICY, build_tiny_policy
+
+    root = tmp_path_factory.mktemp("export-velocity")
+    ckpt = build_tiny_policy(tiny_artifact_data, root / "tiny-velocity.safetensors",
+                             policy={**TINY_POLICY, "velocity_input": True})
+    export_artifact(ckpt, tiny_artifact_data, root / "tiny-velocity", n_check=16)
+    return root / "tiny-velocity"
 
 
 @pytest.fixture(scope="session")

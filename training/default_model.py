@@ -70,8 +70,10 @@ FULL = Plan(
     # The last epoch, not the one with the lowest open-loop MSE on the expert's validation worlds: that rule picked
     # epochs 0-9 of the DAgger rounds, and keeping the last one with a second round took the same build from 29 to
     # 44 goals on 60 held-out worlds, 53 with 30 epochs (docs/drive.md, stop 31), which keep two rounds inside the
-    # 15-min build.
-    downstream_overrides=("optim.epochs=30", "optim.select=last"),
+    # 15-min build. The robot's odometry velocity over the history frames as an input (model.velocity_input): a robot
+    # pressed against something sees six still frames either way, its wheels tell; it took the same build from 53
+    # to 61 goals on those worlds and its stalled goals from 39-59 % to 10-12 % per seed (docs/drive.md, stop 32).
+    downstream_overrides=("optim.epochs=30", "optim.select=last", "model.velocity_input=true"),
     dagger_rounds=2,
     dagger_beta=0.5,
     # 60 new worlds per round: of the candidates, the most goals reached on 60 held-out worlds (docs/drive.md, stop 25).
@@ -92,7 +94,7 @@ QUICK = Plan(
     downstream_config="downstream-cpu.yaml",
     # batches of 4: 3 steps per epoch on the quick world, so the fault drill can kill a stage mid-epoch
     downstream_overrides=("optim.epochs=2", "optim.batch_size=4", "data.curate=false", "model.head_hidden=32",
-                          "run.save_every=2"),
+                          "run.save_every=2", "model.velocity_input=true"),
     dagger_worlds=2,
 )  # fmt: skip
 

@@ -303,6 +303,12 @@ class PolicyConfig:
     # graph answers with the best-scored one. Regression on one trajectory averages an expert that passes
     # an obstacle sometimes on the left and sometimes on the right into a path straight through it.
     modes: int = 1
+    # The robot's own motion as an input: the odometry (v, ω) over each of the τP history frames' 4 Hz periods
+    # (:func:`training.dataset.windows.odometry_velocity`), normalized with the action limits like the actions.
+    # A robot pressed against something sees τP identical frames, as does one waiting for a pedestrian; its
+    # wheels' velocity tells them apart (the privileged driver stops stalling with it, docs/drive.md).
+    velocity_input: bool = False
+    velocity_dim: int = 32  # velocity MLP output
 
     def __post_init__(self) -> None:
         if self.modes < 1:
@@ -366,11 +372,14 @@ class PolicyModel(nn.Module):
             seeded(s, 3, lambda: kaiming_transformer(self.history.transformer))
         goal_in = 2 if cfg.goal_normalization == "unit" else 3
         self.goal_mlp = seeded(s, 4, lambda: mlp([goal_in, cfg.goal_dim, cfg.goal_dim], final_act=True))
+        vel_dim = cfg.velocity_dim if cfg.velocity_input else 0
+        if cfg.velocity_input:  # (τP · 2) normalized (v, ω) -> velocity_dim
+            self.velocity_mlp = seeded(s, 6, lambda: mlp([cfg.n_frames * 2, vel_dim, vel_dim], final_act=True))
         # K > 1: K trajectories (K * τF * 2) then K scores
         n_out = cfg.horizon * 2 if cfg.modes == 1 else cfg.modes * (cfg.horizon * 2 + 1)
-        head = seeded(s, 5, lambda: mlp([d + cfg.goal_dim, cfg.head_hidden, cfg.head_hidden, n_out]))
+        head = seeded(s, 5, lambda: mlp([d + cfg.goal_dim + vel_dim, cfg.head_hidden, cfg.head_hidden, n_out]))
         if not cfg.use_images:  # the same head minus the image columns: identical weights on the goal inputs
-            first = nn.Linear(cfg.goal_dim, cfg.head_hidden)
+            first = nn.Linear(cfg.goal_dim + vel_dim, cfg.head_hidden)
             with torch.no_grad():
                 first.weight.copy_(head[0].weight[:, d:])
                 first.bias.copy_(head[0].bias)
@@ -381,38 +390,43 @@ class PolicyModel(nn.Module):
         """(B, H, W, 3) uint8 -> (B, d) per-frame embeddings (``encoder.onnx``)."""
         return self.frame_encoder.forward_uint8(frames_uint8)
 
-    def _head_out(self, embeddings: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    def _head_out(self, embeddings: torch.Tensor, goal: torch.Tensor, velocity: torch.Tensor | None) -> torch.Tensor:
         if self.cfg.goal_normalization == "unit":  # the authors' unit (r, θ) vector; in the exported graph too
             g = self.goal_mlp(goal / (torch.linalg.vector_norm(goal, dim=-1, keepdim=True) + 6e-6))
         else:
             g = self.goal_mlp(goal_features(goal))
-        z = torch.cat([self.history(embeddings), g], dim=-1) if self.use_images else g
-        return self.head(z)
+        parts = [self.history(embeddings), g] if self.use_images else [g]
+        if self.cfg.velocity_input:
+            if velocity is None:
+                raise ValueError("this policy takes the robot's velocity (velocity_input): pass (B, τP, 2)")
+            parts.append(self.velocity_mlp(velocity[:, -self.cfg.n_frames :].flatten(1)))  # (B, τP, 2) -> (B, 2τP)
+        return self.head(torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0])
 
-    def decode_modes(self, embeddings: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def decode_modes(self, embeddings: torch.Tensor, goal: torch.Tensor,
+                     velocity: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Every hypothesis: (B, K, τF, 2) normalized actions and (B, K) scores (K = ``cfg.modes``; K = 1: scores 0)."""
-        out = self._head_out(embeddings, goal)
+        out = self._head_out(embeddings, goal, velocity)
         k, n = self.cfg.modes, self.cfg.horizon * 2
         if k == 1:
             return out.view(-1, 1, self.cfg.horizon, 2), out.new_zeros((out.shape[0], 1))
         return out[:, : k * n].reshape(-1, k, self.cfg.horizon, 2), out[:, k * n :]  # (B, K, τF, 2), (B, K)
 
-    def decode(self, embeddings: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """(B, τP, d) embeddings + (B, 2) goal -> (B, τF, 2) normalized actions (``head.onnx``): the
-        best-scored hypothesis when ``cfg.modes`` > 1."""
+    def decode(self, embeddings: torch.Tensor, goal: torch.Tensor, velocity: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, τP, d) embeddings + (B, 2) goal [+ (B, τP, 2) normalized velocity] -> (B, τF, 2) normalized
+        actions (``head.onnx``): the best-scored hypothesis when ``cfg.modes`` > 1."""
         if self.cfg.modes == 1:
-            return self._head_out(embeddings, goal).view(-1, self.cfg.horizon, 2)  # (B, τF, 2)
-        trajs, scores = self.decode_modes(embeddings, goal)
+            return self._head_out(embeddings, goal, velocity).view(-1, self.cfg.horizon, 2)  # (B, τF, 2)
+        trajs, scores = self.decode_modes(embeddings, goal, velocity)
         best = scores.argmax(dim=1)[:, None, None, None].expand(-1, 1, self.cfg.horizon, 2)  # (B, 1, τF, 2)
         return torch.gather(trajs, 1, best).squeeze(1)  # (B, τF, 2)
 
-    def forward(self, frames_uint8: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """(B, τP, H, W, 3) uint8 + (B, 2) -> (B, τF, 2) (``policy.onnx``)."""
+    def forward(self, frames_uint8: torch.Tensor, goal: torch.Tensor, velocity: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, τP, H, W, 3) uint8 + (B, 2) [+ (B, τP, 2)] -> (B, τF, 2) (``policy.onnx``)."""
         b, t = frames_uint8.shape[:2]
         if not self.use_images:
-            return self.decode(frames_uint8.new_zeros((b, t, 0), dtype=torch.float32), goal)
+            return self.decode(frames_uint8.new_zeros((b, t, 0), dtype=torch.float32), goal, velocity)
         emb = self.encode(frames_uint8.reshape(b * t, *frames_uint8.shape[2:]))  # (B*τP, d)
-        return self.decode(emb.view(b, t, -1), goal)  # (B, τP, d) -> (B, τF, 2)
+        return self.decode(emb.view(b, t, -1), goal, velocity)  # (B, τP, d) -> (B, τF, 2)
 
     def embed_float(self, frames: torch.Tensor) -> torch.Tensor:
         """Training path: (B, τP, 3, H, W) float in [0, 1] -> (B, τP, d) frame embeddings ((B, τP, 0) without images)."""

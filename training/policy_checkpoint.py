@@ -31,12 +31,13 @@ def policy_contract(cfg: PolicyConfig, base: Contract) -> Contract:
     """The contract a policy serves under: the dataset's limits and geometry plus the policy's sizes."""
     from dataclasses import replace
 
-    return replace(
+    contract = replace(
         base,
         input=replace(base.input, n_frames=cfg.n_frames),
         actions=replace(base.actions, horizon=cfg.horizon),
         io=replace(base.io, embed_dim=cfg.encoder.embed_dim if cfg.use_images else 0),
     )
+    return contract.with_velocity() if cfg.velocity_input else contract
 
 
 def save_policy(
@@ -71,6 +72,8 @@ def load_policy(path: Path | str) -> tuple[PolicyModel, Contract, Checkpoint]:
         raise UserError(f"policy checkpoint {path} has no config['policy']")
     cfg = policy_config_from_dict(ckpt.config["policy"])
     contract = ckpt.contract_obj()
+    if cfg.velocity_input and not contract.takes_velocity:  # saved before the contract named the input
+        contract = contract.with_velocity()
     spec: InputSpec = contract.input
     model = PolicyModel(cfg, spec)
     missing, unexpected = model.load_state_dict(ckpt.state, strict=False)

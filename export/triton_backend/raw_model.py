@@ -132,13 +132,27 @@ class TritonPythonModel:
                 raise RequestError(f"goal[{b}]: distance must be in [0, {limit}] m, got {distance}")
         return goal
 
+    def _velocity(self, request, batch):
+        """(B, τP, 2) float32 odometry (v m/s, ω rad/s) for a model that takes it (contract io.velocity_name)."""
+        name = self.contract.io.velocity_name
+        tensor = pb_utils.get_input_tensor_by_name(request, name)
+        T = self.contract.input.n_frames
+        if tensor is None:
+            raise RequestError(f"{name}: required by this model: (B, {T}, 2) odometry (v m/s, omega rad/s), oldest first")
+        vel = tensor.as_numpy().astype(np.float32)
+        if vel.shape != (batch, T, 2) or not np.isfinite(vel).all():
+            raise RequestError(f"{name}: expected finite (B={batch}, {T}, 2), got shape {list(vel.shape)}")
+        return vel
+
     def execute(self, requests):
         responses = [None] * len(requests)
-        good, frames, goals = [], [], []
+        good, frames, goals, vels = [], [], [], []
         for i, request in enumerate(requests):
             try:
                 f = self._frames(request)
                 goals.append(self._goal(request, f.shape[0]))
+                if self.contract.io.velocity_name is not None:
+                    vels.append(self._velocity(request, f.shape[0]))
                 frames.append(f)
                 good.append(i)
             except RequestError as exc:
@@ -150,6 +164,8 @@ class TritonPythonModel:
             feeds = {io_.goal_name: np.concatenate(goals)}  # (sum of B, 2)
             if io_.frames_name in self.graph_inputs:  # a goal-only baseline graph has no frames input
                 feeds[io_.frames_name] = np.concatenate(frames)  # (sum of B, τP, H, W, 3)
+            if io_.velocity_name is not None:
+                feeds[io_.velocity_name] = np.concatenate(vels)  # (sum of B, τP, 2)
             try:
                 results = self.session.run(self.outputs, feeds)
             except Exception as exc:

@@ -80,12 +80,20 @@ def build_tiny_policy(
     wcfg = WindowConfig(n_past=cfg.n_frames, n_future=cfg.horizon)
     train = WindowIndex(ds, "train", wcfg, contract.actions)
     test = WindowIndex(ds, "test", wcfg, contract.actions, cache=train.cache)
+    if cfg.velocity_input:  # the robot's odometry as a third input, as the default recipe trains it
+        train.attach_velocity()
+        test.attach_velocity()
+
+    def inputs(b: dict[str, np.ndarray]) -> list[Any]:
+        vel = [torch.from_numpy(b["velocity"])] if cfg.velocity_input else []
+        return [torch.from_numpy(b["frames"]), torch.from_numpy(b["goal"]), *vel]
+
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     rng = np.random.default_rng(seed)
     model.train()
     for _ in range(steps):
         b = train.batch(rng.integers(0, len(train), size=8))
-        pred = model(torch.from_numpy(b["frames"]), torch.from_numpy(b["goal"]))
+        pred = model(*inputs(b))
         loss = torch.nn.functional.mse_loss(pred, torch.from_numpy(b["actions"]))
         opt.zero_grad()
         loss.backward()
@@ -93,7 +101,7 @@ def build_tiny_policy(
     model.eval()
     with torch.no_grad():
         b = test.batch(np.arange(len(test)))
-        pred = model(torch.from_numpy(b["frames"]), torch.from_numpy(b["goal"])).numpy()
+        pred = model(*inputs(b)).numpy()
     err = (pred - b["actions"]) ** 2  # (N, τF, 2)
     metrics = {"test_mse_3s": float(err[:, :12].mean()), "test_mse_5s": float(err.mean()), "train_steps": steps}
     return save_policy(

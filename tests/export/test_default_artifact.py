@@ -74,7 +74,8 @@ def test_default_artifact_answers_through_the_service_engine() -> None:
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (2, spec.n_frames, spec.height, spec.width, 3), dtype=np.uint8)
     goal = np.array([[5.0, 0.3], [5.0, -0.3]], np.float32)
-    actions = engine.velocities(engine.predict(frames, goal))  # (2, τF, 2) m/s, rad/s
+    velocity = np.tile(np.array([[0.5, 0.0]], np.float32), (2, spec.n_frames, 1))  # (2, τP, 2) driving straight
+    actions = engine.velocities(engine.predict(frames, goal, velocity))  # (2, τF, 2) m/s, rad/s
     lo, hi = np.asarray(engine.contract.actions.action_min), np.asarray(engine.contract.actions.action_max)
     assert actions.shape == (2, engine.contract.actions.horizon, 2) and np.isfinite(actions).all()
     assert (actions >= lo - 1e-5).all() and (actions <= hi + 1e-5).all()

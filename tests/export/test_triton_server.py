@@ -30,10 +30,23 @@ TOL = 1e-4
 pytestmark = pytest.mark.timeout(180)
 
 
+#: The velocity model's name in the same repository (tests/fixtures_export.py's ``tiny_velocity_artifact``).
+VEL = "vanpvel"
+
+
 @pytest.fixture(scope="module")
-def server(committed_tiny_artifact: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[TritonServer]:
+def server(committed_tiny_artifact: Path, request: pytest.FixtureRequest,
+           tmp_path_factory: pytest.TempPathFactory) -> Iterator[TritonServer]:
     work = tmp_path_factory.mktemp("tritonserver")
     write_model_repository(committed_tiny_artifact, work / "repo", RepositoryOptions(backend="python"))
+    try:  # the model that also takes the robot's velocity (it needs torch to train; torch-free installs go without)
+        velocity_artifact = request.getfixturevalue("tiny_velocity_artifact")
+    except pytest.skip.Exception:
+        velocity_artifact = None
+    if velocity_artifact is not None:
+        write_model_repository(velocity_artifact, work / "repo-vel", RepositoryOptions(backend="python", name=VEL))
+        for model in (VEL, VEL + "_raw"):
+            (work / "repo-vel" / model).rename(work / "repo" / model)
     try:
         with tritonserver(work / "repo", work) as srv:
             yield srv
@@ -154,6 +167,26 @@ def test_bad_requests_are_refused_naming_the_field(proto: str, server: TritonSer
     # The server still answers afterwards.
     frames, goal = expected_inputs(batch=1)
     assert _infer(mod, url, "vanp", {"frames": frames, "goal": goal}, {"frames": "UINT8", "goal": "FP32"}).as_numpy("velocities").shape == (1, 20, 2)
+
+
+@CLIENTS
+def test_a_velocity_model_takes_the_velocity_tensor_on_both_models(proto: str, server: TritonServer,
+                                                                   tiny_velocity_artifact: Path) -> None:
+    """The tensor and raw models of a velocity artifact answer as vanp's engine with the odometry given, and the raw
+    model refuses a request without it, naming the input."""
+    from service.engine import Engine
+
+    vel_engine = Engine.load(tiny_velocity_artifact)
+    frames, goal = expected_inputs(batch=2)
+    velocity = np.stack([np.zeros((6, 2)), np.tile([[0.8, 0.3]], (6, 1))]).astype(np.float32)  # (B, τP, 2)
+    want = vel_engine.velocities(vel_engine.predict(frames, goal, velocity))
+    mod, url = _client(proto, server)
+    types = {"frames": "UINT8", "goal": "FP32", "velocity": "FP32"}
+    for model in (VEL, VEL + "_raw"):
+        res = _infer(mod, url, model, {"frames": frames, "goal": goal, "velocity": velocity}, types)
+        assert np.max(np.abs(res.as_numpy("velocities") - want)) <= TOL, model
+    with pytest.raises(InferenceServerException, match="velocity"):
+        _infer(mod, url, VEL + "_raw", {"frames": frames, "goal": goal}, types)
 
 
 def test_concurrent_requests_are_batched_and_answered_each(server: TritonServer, engine) -> None:

@@ -28,7 +28,9 @@ def test_default_model_quick_builds_a_policy_and_is_cached(tmp_path: Path, capsy
     model, contract, ckpt = load_policy(policy)
     assert contract.input.n_frames == 6 and contract.actions.horizon == 20 and model.use_images
     # The default model is trained on, and tells robots to send, the planner local goal (docs/api.md).
-    assert contract.goal.definition == "planner" and contract.goal.lookahead_m == 5.0 and contract.version == 2
+    assert contract.goal.definition == "planner" and contract.goal.lookahead_m == 5.0
+    # ... and the robot's odometry velocity as a third input (contract version 3; docs/api.md).
+    assert model.cfg.velocity_input and contract.io.velocity_name == "velocity" and contract.version == 3
     assert ckpt.config["downstream"]["model"]["init"].startswith("vanp:")
     assert ckpt.config["downstream"]["model"]["mode"] == "frozen"
     stamps = {p.stem: json.loads(p.read_text()) for p in (work / "stamps").glob("*.json")}

@@ -728,3 +728,80 @@ def test_privileged_dagger_bench_ablation_reads_only_its_input_groups(tiny_polic
     capsys.readouterr()
     assert main([*args, "--inputs", "rays"]) == 2
     assert "including goal" in capsys.readouterr().err
+
+
+# ---- the robot's own velocity as a policy input ------------------------------------------------------
+
+
+def test_odometry_velocity_is_each_periods_motion_in_the_frame_it_started_from() -> None:
+    """Straight at 0.8 m/s on a heading of 2 rad, then turning on the spot through ±π: v and ω per 0.25 s period
+    come back exactly (the heading change wrapped), and the first pose, with nothing before it, gives 0."""
+    from export.contract import odometry_velocity
+
+    dt = 0.25
+    yaw = 2.0
+    straight = [(k * 0.2 * np.cos(yaw), k * 0.2 * np.sin(yaw), yaw) for k in range(4)]
+    x, y = straight[-1][:2]
+    spin = [(x, y, np.pi - 0.1 + 0.3 * k) for k in range(1, 4)]  # crosses +π: 3.34 and 3.64 wrap below -2.6
+    spin = [(a, b, (c + np.pi) % (2 * np.pi) - np.pi) for a, b, c in spin]
+    vel = odometry_velocity(np.array(straight + spin), dt)
+    np.testing.assert_allclose(vel[0], [0.0, 0.0])
+    np.testing.assert_allclose(vel[1:4], [[0.8, 0.0]] * 3, atol=1e-12)
+    np.testing.assert_allclose(vel[4], [0.0, (np.pi + 0.2 - yaw) / dt], atol=1e-12)
+    np.testing.assert_allclose(vel[5:], [[0.0, 1.2]] * 2, atol=1e-9)
+
+
+def test_a_velocity_policy_drives_on_the_velocity_it_was_trained_on(three_worlds: Path, tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """``model.velocity_input``: the checkpoint drives a DAgger run; at every answered slot the velocity the driver
+    fed the model equals, to float32 rounding, the ``velocity`` a training window centred on that tick of the
+    written run carries (``WindowIndex.attach_velocity``): training and driving compute the input alike. The
+    policy's answer depends on it, and a call without it is refused."""
+    import torch
+
+    from training.cli import train
+    from training.dataset.format import Dataset, write_manifest
+    from training.dataset.windows import WindowConfig, WindowIndex
+    from training.evaluation.drive.dagger import dagger_run
+    from training.evaluation.drive.drivers import CheckpointDriver
+    from training.world.synth import dataset_manifest, write_run
+
+    runs = tmp_path / "runs"
+    assert train(["downstream", "--config", "training/configs/downstream-goal-only.yaml", f"data.root={three_worlds}",
+                  "data.goal=planner", "data.curate=false", "model.velocity_input=true", "optim.epochs=1",
+                  "optim.batch_size=4", f"run.runs_dir={runs}", "run.name=vel"]) == 0
+    driver = CheckpointDriver(runs / "vel" / "checkpoints" / "policy.safetensors")
+    assert driver.velocity_input and driver.model.cfg.velocity_input
+    fed: dict[int, np.ndarray] = {}
+    velocity_of = driver._velocity
+
+    def record(frame: Frame) -> torch.Tensor:
+        v = velocity_of(frame)
+        fed[int(frame.slot)] = v[0].numpy().copy()
+        return v
+
+    monkeypatch.setattr(driver, "_velocity", record)
+    run, stats = dagger_run(900004, 40, driver, beta=0.5)
+    assert stats["policy_ticks"] > 0 and len(fed) == 40
+    out = tmp_path / "d"
+    rec, _ = write_run(out, 0, run)
+    write_manifest(out, dataset_manifest([rec], seed=0, worlds=1, ticks=40),
+                   {"train": [rec.id], "val": [], "test": [], "seed": 0, "fractions": [1.0, 0.0, 0.0]})
+    ds = Dataset.open(out)
+    index = WindowIndex(ds, "train", WindowConfig(n_past=6, n_future=20, goal="planner", curate=False),
+                        driver.contract.actions)
+    index.attach_velocity()
+    b = index.batch(np.arange(len(index)), images=False)
+    for center, vel in zip(b["center"], b["velocity"], strict=True):
+        np.testing.assert_allclose(fed[int(center)], vel, atol=1e-6)  # (τP, 2) normalized, oldest first
+    assert np.abs(b["velocity"]).max() > 0.1  # the robot moved: the check compared real motion, not zeros
+
+    model = driver.model
+    frames = torch.zeros((1, 6, 98, 126, 3), dtype=torch.uint8)
+    goal = torch.tensor([[3.0, 0.2]])
+    with torch.no_grad():
+        still = model(frames, goal, torch.zeros((1, 6, 2)))
+        moving = model(frames, goal, torch.from_numpy(b["velocity"][-1:]))
+    assert float((still - moving).abs().max()) > 1e-4
+    with pytest.raises(ValueError, match="velocity"):
+        model(frames, goal)

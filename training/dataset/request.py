@@ -3,8 +3,8 @@
 Takes τP consecutive frames (oldest first) of a trajectory and the local goal (polar, in the robot
 frame at the last frame: what training's ``auto`` goal uses — on a dataset with the planner's routes
 the ``planner`` point ``--lookahead`` m along the route, else the odometry position ``--horizon``
-steps ahead), and writes the JSON
-body with base64 frames; with ``--jpeg-dir`` also the frames as ``frame_0.jpg`` ... for a
+steps ahead) and the robot's odometry velocity over the frames (``velocity``: a model that takes it
+needs it, others ignore it), and writes the JSON body with base64 frames; with ``--jpeg-dir`` also the frames as ``frame_0.jpg`` ... for a
 multipart upload. The JPEG bytes are the dataset's own files, so the service decodes the very
 pixels the model was trained on.
 """
@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import argparse
 import base64
+import json
 from pathlib import Path
 
 from export.atomic import atomic_write_bytes, atomic_write_json
-from export.contract import polar_goal
+from export.contract import polar_goal, window_velocity
 from training.dataset.format import Dataset
 from training.errors import UserError
 
@@ -73,9 +74,12 @@ def build_request(
         distance, bearing = (float(v) for v in polar_goal(np.zeros(3), xy))
     else:
         distance, bearing = (float(v) for v in polar_goal(pose[t], pose[t + horizon, :2]))
+    # The robot's odometry over the τP frames (a model that takes it needs it; others ignore it).
+    velocity = window_velocity(pose[max(0, t - n_frames) : t + 1], n_frames, 1.0 / float(ds.manifest.rate_hz))
     body: dict[str, object] = {
         "frames": [base64.b64encode(b).decode("ascii") for b in jpegs],
         "goal": {"distance": round(distance, 6), "bearing": round(bearing, 6)},
+        "velocity": [[round(float(v), 6), round(float(w), 6)] for v, w in velocity],
         "request_id": f"{tid}-{t:06d}",
     }
     return body, jpegs
@@ -99,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
         for i, data in enumerate(jpegs):
             atomic_write_bytes(args.jpeg_dir / f"frame_{i}.jpg", data)
             names.append(f"-F frames=@{args.jpeg_dir / f'frame_{i}.jpg'}")
+        velocity = json.dumps(body["velocity"], separators=(",", ":"))
         print(f"  curl -s {' '.join(names)} -F distance={goal['distance']} -F bearing={goal['bearing']} "
-              "http://127.0.0.1:8000/predict")
+              f"-F 'velocity={velocity}' http://127.0.0.1:8000/predict")
     return 0
 

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from export.atomic import atomic_write_bytes, atomic_write_with
-from export.contract import GOAL_DEFINITIONS, ActionSpec, normalize_actions, polar_goal
+from export.contract import GOAL_DEFINITIONS, ActionSpec, normalize_actions, odometry_velocity, polar_goal
 from training.dataset.format import Dataset
 from training.errors import DatasetError
 
@@ -198,6 +198,7 @@ class WindowIndex:
         self.actions = np.zeros((total_frames, 2), np.float32)  # normalized
         self.raw_actions = np.zeros((total_frames, 2), np.float32)  # physical
         ids = ds.split_ids(split)
+        self.ids = list(ids)
         self.goal_definition = self._resolve_goal(ds, ids, cfg)
         if self.goal_definition == "planner":
             self.route_step = float(ds.manifest.provenance.get("local_goal", {}).get(ROUTE_STEP_KEY, 0.25))
@@ -264,6 +265,18 @@ class WindowIndex:
                 f"{ds.root}: split {split!r} has no windows of {cfg.n_past}+{cfg.n_future} steps "
                 f"({too_short} trajectories too short, {total - self.report.kept} windows curated away)"
             )
+
+    def attach_velocity(self, key: str = "velocity") -> None:
+        """Attach each frame's odometry (v, ω) (:func:`~export.contract.odometry_velocity` over its trajectory's
+        poses), normalized with the action limits, as the frame extra ``key``: ``batch()`` then carries
+        (B, τP, 2) for a policy with ``velocity_input``."""
+        vel = np.zeros((len(self.pose), 2), np.float32)
+        dt = 1.0 / float(self.ds.manifest.rate_hz)
+        for tid in self.ids:
+            o = self.cache.offsets[tid]
+            n = int(self.traj_end[o]) - o + 1
+            vel[o : o + n] = normalize_actions(odometry_velocity(self.pose[o : o + n], dt), self.action_spec)
+        self.frame_extras[key] = vel
 
     def _route_clear(self, ds: Dataset, ids: list[str], margin_m: float) -> np.ndarray:
         """(total_frames, K) bool: each logged route sample's chord from the true pose, clear of the planner's map."""

@@ -84,6 +84,8 @@ class DownstreamModelConfig:
     # Trajectory hypotheses: 1 = one regressed trajectory (the paper); K > 1 = K scored hypotheses trained
     # winner-takes-all, the best-scored one answered (training.models.PolicyConfig.modes).
     modes: int = 1
+    # The robot's odometry (v, ω) over the τP history frames as a third input (PolicyConfig.velocity_input).
+    velocity_input: bool = False
     # Sizes of p_φ + history Transformer for random/imagenet init (default: the paper's ResNet-50; the CPU
     # configs pick the small CNN); with vanp:<ckpt> they come from the checkpoint (these are then ignored,
     # and the resolved sizes are written to the run's config).

@@ -107,7 +107,10 @@ def make_index(ds: Dataset, split: str, cfg: DownstreamConfig, cache: FrameCache
         goal_chord_margin_m=d.goal_chord_margin_m,
         curate=d.curate,
     )
-    return WindowIndex(ds, split, wcfg, contract.actions, cache=cache)
+    index = WindowIndex(ds, split, wcfg, contract.actions, cache=cache)
+    if cfg.model.velocity_input:
+        index.attach_velocity()
+    return index
 
 
 def goal_spec(cfg: DownstreamConfig, definition: str, base: GoalSpec) -> GoalSpec:
@@ -230,6 +233,7 @@ def build_policy(cfg: DownstreamConfig, contract: Contract) -> tuple[PolicyModel
         init_seed=cfg.run.seed,  # every baseline's trainable parts start from the same weights
         goal_normalization="unit" if cfg.data.goal == "reference" else "none",
         modes=mc.modes,
+        velocity_input=mc.velocity_input,
     )
     model = PolicyModel(pcfg, contract.input)  # imagenet weights load here, from the local file
     # The saved config must rebuild the model without the weights file (the checkpoint holds the weights).
@@ -293,10 +297,11 @@ def training_step(
         if augment is not None:
             x = augment(x)
         emb = model.embed_float(x)  # (B, τP, E)
+    velocity = batch["velocity"].to(device) if model.cfg.velocity_input else None  # (B, τP, 2) normalized
     if model.cfg.modes == 1:
-        loss = step_weighted_mse(model.decode(emb, goal), target, step_weights)  # (B, τF, 2) vs (B, τF, 2)
+        loss = step_weighted_mse(model.decode(emb, goal, velocity), target, step_weights)  # (B, τF, 2) vs (B, τF, 2)
     else:
-        loss = multimodal_loss(*model.decode_modes(emb, goal), target, step_weights)
+        loss = multimodal_loss(*model.decode_modes(emb, goal, velocity), target, step_weights)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     if grad_clip > 0:

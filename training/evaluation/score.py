@@ -160,7 +160,8 @@ def predict_windows(
             emb = embeddings[torch.from_numpy(past)].to(device)  # (B, τP, E)
         else:
             emb = goal.new_zeros((len(goal), tau_p, 0))
-        preds.append(model.decode(emb, goal).cpu().numpy())
+        velocity = torch.from_numpy(b["velocity"]).to(device) if model.cfg.velocity_input else None  # (B, τP, 2)
+        preds.append(model.decode(emb, goal, velocity).cpu().numpy())
         targets.append(b["actions"])
         goals.append(b["goal"])
     model.train(was_training)

@@ -69,7 +69,8 @@ def dagger_run(seed: int, ticks: int, driver: Driver, beta: float, *, lookahead_
         far.append(expert.goal.copy())
         routes.append(resample(planner.polyline(gt[-1][:2], expert.goal), arclengths))
         goal = local_goal(world.gt_pose, expert.goal)
-        plan = driver.frame(Frame(t=k / LOG_HZ, jpeg=encode_jpeg(rgb) if driver.vision else None, slot=k, goal=goal))
+        plan = driver.frame(Frame(t=k / LOG_HZ, jpeg=encode_jpeg(rgb) if driver.vision else None, slot=k, goal=goal,
+                                  odom=odom[-1]))
         use_expert = plan is None or coin.random() < beta
         cmd = label if use_expert else plan.command_at(0.0)
         by_policy += int(not use_expert)

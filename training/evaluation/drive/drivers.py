@@ -19,11 +19,17 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
-from export.contract import crop_resize, denormalize_actions, integrate_unicycle
+from export.contract import (
+    crop_resize,
+    denormalize_actions,
+    integrate_unicycle,
+    normalize_actions,
+    window_velocity,
+)
 from training.world.robot import RobotLimits
 
 
@@ -60,6 +66,7 @@ class Frame:
     slot: int | None = None  # the 4 Hz slot this frame opens (None: a frame within an already open slot)
     goal: np.ndarray | None = None  # (2,) local goal (distance m, bearing rad) at t, for slot frames
     view: PrivilegedView | None = None  # the world's state at t, for slot frames of privileged drivers only
+    odom: np.ndarray | None = None  # (3,) the robot's odometry pose (x, y, yaw) at t, for slot frames
 
 
 @dataclass(frozen=True)
@@ -160,6 +167,27 @@ def decode_jpeg(data: bytes, height: int, width: int) -> np.ndarray:
     return crop_resize(rgb, height, width)
 
 
+class OdometryWindow:
+    """The robot's odometry velocity over its last τP slots (:func:`~export.contract.window_velocity` of the slot
+    poses), as training computes it (``WindowIndex.attach_velocity``). What a robot sends a model whose contract
+    names ``io.velocity_name``."""
+
+    def __init__(self, n_frames: int, dt: float) -> None:
+        self.n, self.dt = n_frames, dt
+        self._poses: deque[np.ndarray] = deque(maxlen=n_frames + 1)
+
+    def clear(self) -> None:
+        """A new run."""
+        self._poses.clear()
+
+    def push(self, odom: np.ndarray | None) -> np.ndarray:
+        """The slot's odometry pose (x, y, yaw) -> (τP, 2) physical (v m/s, ω rad/s), oldest first."""
+        if odom is None:
+            raise ValueError("this policy takes the robot's velocity: the harness must give each slot frame its odometry")
+        self._poses.append(np.asarray(odom, np.float64))
+        return window_velocity(np.stack(self._poses), self.n, self.dt)
+
+
 class CheckpointDriver:
     """A policy checkpoint (``.safetensors``) run in this process with torch: for models that are not exported,
     such as the learned goal-only policy (its ONNX export is refused: it has no image path)."""
@@ -183,16 +211,25 @@ class CheckpointDriver:
         self.name = name or Path(checkpoint).stem
         self.stats = DriverStats()
         self._window: deque[np.ndarray] = deque(maxlen=self.tau_p)
+        self.velocity_input = bool(self.model.cfg.velocity_input)
+        self._odom = OdometryWindow(self.contract.input.n_frames, self.contract.dt)
 
     def start(self, run_id: str) -> None:  # noqa: D102 - see Driver
         self.stats = DriverStats()
         self._window.clear()
+        self._odom.clear()
+
+    def _velocity(self, frame: Frame) -> Any:
+        """(1, τP, 2) normalized, as the model was trained on it."""
+        vel = normalize_actions(self._odom.push(frame.odom), self.contract.actions)
+        return self._torch.from_numpy(vel.astype(np.float32)[None])
 
     def frame(self, frame: Frame) -> Plan | None:  # noqa: D102 - see Driver
         if frame.slot is None:
             return None
         assert frame.goal is not None
         spec = self.contract.input
+        velocity = self._velocity(frame) if self.velocity_input else None
         if self.vision:
             assert frame.jpeg is not None
             self._window.append(decode_jpeg(frame.jpeg, spec.height, spec.width))
@@ -208,7 +245,8 @@ class CheckpointDriver:
             torch.set_num_threads(self.threads)
         try:
             with torch.no_grad():
-                out = self.model(torch.from_numpy(frames), torch.from_numpy(np.asarray(frame.goal, np.float32)[None]))
+                out = self.model(torch.from_numpy(frames), torch.from_numpy(np.asarray(frame.goal, np.float32)[None]),
+                                 velocity)
         finally:
             if prev != self.threads:
                 torch.set_num_threads(prev)

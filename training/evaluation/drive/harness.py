@@ -194,7 +194,8 @@ def drive(seed: int, driver: Driver, ref: Reference, cfg: DriveConfig, run_id: s
                     jpeg = encode_jpeg(rgb) if rgb is not None else None
                     goal = local_goal(world.gt_pose, current_goal()) if slot is not None else None
                     view = privileged_view(world) if slot is not None and privileged else None
-                    plan = driver.frame(Frame(t=t, jpeg=jpeg, slot=slot, goal=goal, view=view))
+                    odom = world.odom_pose if slot is not None else None
+                    plan = driver.frame(Frame(t=t, jpeg=jpeg, slot=slot, goal=goal, view=view, odom=odom))
                     if slot is not None and jpeg is not None and goal is not None:
                         log.observations.append((slot, jpeg, goal))
                     if plan is not None:

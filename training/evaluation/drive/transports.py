@@ -35,7 +35,7 @@ import numpy as np
 
 from export.contract import Contract, denormalize_actions, integrate_unicycle
 from training.errors import UserError
-from training.evaluation.drive.drivers import DriverStats, Frame, Plan
+from training.evaluation.drive.drivers import DriverStats, Frame, OdometryWindow, Plan
 
 #: Sim time 0 must not be stamp 0 (the node reads a zero stamp as "no stamp" and falls back to arrival time).
 STAMP_EPOCH = 1000.0
@@ -197,6 +197,8 @@ class ZenohDriver:
         self.stats = DriverStats()
         self.client: Any = None
         self._runs = 0
+        # A velocity model: the robot's odometry velocity goes with every goal (one goal per slot, as a robot would).
+        self._odom = OdometryWindow(contract.input.n_frames, contract.dt) if contract.takes_velocity else None
 
     def start(self, run_id: str) -> None:  # noqa: D102 - see drivers.Driver
         from service.client import ZenohClient
@@ -209,15 +211,19 @@ class ZenohDriver:
         self.client = ZenohClient(robot, prefix=self.prefix, session=self.session)
         self.stats = DriverStats()
         self._first_slot: int | None = None
+        if self._odom is not None:
+            self._odom.clear()
 
     def _put(self, suffix: str, payload: bytes, encoding: Any) -> None:
         # BLOCK: a lockstep run never wants Zenoh's transmission queue to drop one of its messages.
         self.session.put(self.client.key(suffix), payload, encoding=encoding,
                          congestion_control=self._zenoh.CongestionControl.BLOCK)
 
-    def _send_goal(self, goal: np.ndarray) -> None:
+    def _send_goal(self, goal: np.ndarray, velocity: np.ndarray | None = None) -> None:
+        from service.client import goal_body
+
         z = self._zenoh
-        self._put("goal", json.dumps({"distance": float(goal[0]), "bearing": float(goal[1])}).encode(),
+        self._put("goal", json.dumps(goal_body(float(goal[0]), float(goal[1]), velocity)).encode(),
                   z.Encoding.APPLICATION_JSON)
         self._put("goal", b"{}", z.Encoding.APPLICATION_JSON)  # refused: its error acknowledges the goal before it
         deadline = time.monotonic() + self.timeout_s
@@ -233,7 +239,7 @@ class ZenohDriver:
         assert frame.jpeg is not None
         if frame.slot is not None:
             assert frame.goal is not None
-            self._send_goal(frame.goal)
+            self._send_goal(frame.goal, None if self._odom is None else self._odom.push(frame.odom))
             if self._first_slot is None:
                 self._first_slot = frame.slot
         self._put("camera", compressed_image_cdr(frame.jpeg, STAMP_EPOCH + frame.t),
@@ -278,29 +284,33 @@ class _WindowDriver:
         self.contract, self.name = contract, name
         self.stats = DriverStats()
         self._window: deque[bytes] = deque(maxlen=contract.input.n_frames)
+        self._odom = OdometryWindow(contract.input.n_frames, contract.dt) if contract.takes_velocity else None
 
     def start(self, run_id: str) -> None:  # noqa: D102 - see drivers.Driver
         self.stats = DriverStats()
         self._window.clear()
+        if self._odom is not None:
+            self._odom.clear()
 
     def frame(self, frame: Frame) -> Plan | None:  # noqa: D102 - see drivers.Driver
         if frame.slot is None:
             return None
         assert frame.jpeg is not None and frame.goal is not None
         self._window.append(frame.jpeg)
+        velocity = None if self._odom is None else self._odom.push(frame.odom)  # (τP, 2) m/s, rad/s
         if len(self._window) < self.contract.input.n_frames:
             return None
         self.stats.slots += 1
         t0 = time.perf_counter()
         try:
-            plan = self._answer(list(self._window), frame.goal)
+            plan = self._answer(list(self._window), frame.goal, velocity)
         except Exception:  # a refused or failed request is a missed slot, as on a robot
             self.stats.missed += 1
             return None
         self.stats.wall_s.append(time.perf_counter() - t0)
         return plan
 
-    def _answer(self, jpegs: list[bytes], goal: np.ndarray) -> Plan:
+    def _answer(self, jpegs: list[bytes], goal: np.ndarray, velocity: np.ndarray | None) -> Plan:
         raise NotImplementedError
 
     def close(self) -> None:  # noqa: D102 - see drivers.Driver
@@ -317,8 +327,8 @@ class HttpDriver(_WindowDriver):
         super().__init__(contract, name)
         self.client = HttpClient(url, token=token, timeout=timeout_s)
 
-    def _answer(self, jpegs: list[bytes], goal: np.ndarray) -> Plan:
-        traj = self.client.predict(jpegs, (float(goal[0]), float(goal[1])))
+    def _answer(self, jpegs: list[bytes], goal: np.ndarray, velocity: np.ndarray | None) -> Plan:
+        traj = self.client.predict(jpegs, (float(goal[0]), float(goal[1])), velocity=velocity)
         return Plan.from_answer(traj.raw)
 
     def close(self) -> None:  # noqa: D102 - see drivers.Driver
@@ -335,12 +345,13 @@ class InprocDriver(_WindowDriver):
         self.engine = Engine.load(artifact, Settings(intra_op_threads=threads))
         super().__init__(self.engine.contract, name)
 
-    def _answer(self, jpegs: list[bytes], goal: np.ndarray) -> Plan:
+    def _answer(self, jpegs: list[bytes], goal: np.ndarray, velocity: np.ndarray | None) -> Plan:
         decode_image = _service_decoder()
         spec = self.contract.input
         frames = np.stack([decode_image(j, spec.height, spec.width, field=f"frames[{i}]")
                            for i, j in enumerate(jpegs)])[None]  # (1, τP, H, W, 3)
-        actions = self.engine.predict(frames, np.asarray(goal, np.float32)[None])  # (1, τF, 2) normalized
+        vel_in = None if velocity is None else np.asarray(velocity, np.float32)[None]  # (1, τP, 2)
+        actions = self.engine.predict(frames, np.asarray(goal, np.float32)[None], vel_in)  # (1, τF, 2) normalized
         # The /predict answer's arithmetic, from the contract (docs/api.md): denormalize, integrate.
         vel = denormalize_actions(actions[0], self.contract.actions).astype(np.float64)  # (τF, 2) m/s, rad/s
         dt = self.contract.dt
