@@ -186,9 +186,10 @@ class Engine:
             load_seconds=time.perf_counter() - t0, metadata=meta,
         )
         log.info(
-            "loaded %s (%s %s, sha256 %s) on %s in %.2f s; streaming pair: %s",
-            policy_path, info.name, info.version, info.sha256[:12], policy.get_providers(),
-            engine.load_seconds, "yes" if engine.has_streaming else "no",
+            "loaded %s (%s %s, sha256 %s, contract v%d) on %s in %.2f s; streaming pair: %s; takes the robot's "
+            "velocity: %s", policy_path, info.name, info.version, info.sha256[:12], contract.version,
+            policy.get_providers(), engine.load_seconds, "yes" if engine.has_streaming else "no",
+            f"yes ({contract.io.velocity_name!r})" if contract.takes_velocity else "no",
         )
         return engine
 

@@ -118,7 +118,7 @@ class Prepared:
     decode_ms: float
     seq: int = 0  # the step's place in arrival order: windows take steps in this order (StreamWorker)
     embeddings: np.ndarray | None = None  # (N, E), set by encode_frames
-    pair: tuple[Any, Any, object] | None = None  # (encode, decode, model) the step runs with
+    pair: tuple[Any, Any, object, bool] | None = None  # (encode, decode, model, takes_velocity) the step runs with
     encoder_ms: float = 0.0
 
 
@@ -136,10 +136,13 @@ class StreamProcessor:
         watchdog_s: float,
         max_robots: int = 1024,
         max_batch: int = 32,
+        takes_velocity: bool = False,
     ) -> None:
-        """``encode`` (B, H, W, 3) u8 -> (B, E); ``decode`` ((B, τP, E), (B, 2)) -> (B, τF, 2); ``decode_image(bytes, field)``."""
+        """``encode`` (B, H, W, 3) u8 -> (B, E); ``decode`` ((B, τP, E), (B, 2)) -> (B, τF, 2) (``takes_velocity``:
+        ((B, τP, E), (B, 2), (B, τP, 2)), the velocity sent with each goal); ``decode_image(bytes, field)``."""
         self.encode = encode
         self.decode = decode
+        self.takes_velocity = takes_velocity
         self.decode_image = decode_image
         self.n_frames = n_frames
         self.dt = dt
@@ -151,8 +154,8 @@ class StreamProcessor:
         self.model: object = None  # a tag naming the pair (the node's Engine); decisions carry it
 
     def set_model(self, encode: Callable[[np.ndarray], np.ndarray],
-                  decode: Callable[[np.ndarray, np.ndarray], np.ndarray], model: object, *, n_frames: int,
-                  dt: float) -> None:
+                  decode: Callable[..., np.ndarray], model: object, *, n_frames: int,
+                  dt: float, takes_velocity: bool = False) -> None:
         """Swap in another encoder/head pair (a hot reload); every window restarts, goals hold.
 
         Embeddings of the old encoder are never mixed with the new one's, nor fed to the new head:
@@ -162,10 +165,14 @@ class StreamProcessor:
         """
         with self.lock:
             self.encode, self.decode, self.model = encode, decode, model
-            self.n_frames, self.dt = n_frames, dt
+            self.n_frames, self.dt, self.takes_velocity = n_frames, dt, takes_velocity
             for robot, old in self.windows.items():
                 win = RobotWindow(n_frames, dt)
                 win.goal, win.last_arrival, win.stale = old.goal, old.last_arrival, old.stale
+                fits = old.velocity is not None and old.velocity.shape == (n_frames, 2)
+                win.velocity = old.velocity if takes_velocity and fits else None
+                if takes_velocity and not fits:  # the new head needs a velocity the held goal lacks: wait for one
+                    win.goal = None
                 win.generation = old.generation + 1
                 self.windows[robot] = win
 
@@ -228,7 +235,7 @@ class StreamProcessor:
     def encode_frames(self, prep: Prepared, cancel: Callable[[], bool] | None = None) -> bool:
         """The encoder on every taken frame (steps may run it concurrently); False when ``cancel`` stopped it."""
         with self.lock:  # one pair for the whole step, whatever a concurrent set_model does
-            prep.pair = (self.encode, self.decode, self.model)
+            prep.pair = (self.encode, self.decode, self.model, self.takes_velocity)
         t = time.perf_counter()
         chunks = [np.empty((0, 0), np.float32)]
         frames = np.stack([f[3] for f in prep.taken]) if prep.taken else chunks[0]  # (N, H, W, 3)
@@ -243,16 +250,20 @@ class StreamProcessor:
     def complete(self, prep: Prepared) -> StepResult:
         """The windows in arrival order, then the head on the due ones (steps must complete in ``seq`` order)."""
         assert prep.pair is not None and prep.embeddings is not None, "encode_frames first"
-        _, decode, model = prep.pair
+        _, decode, model, takes_velocity = prep.pair
         result = StepResult(errors=list(prep.errors), dropped=prep.dropped, model=model, taken=len(prep.taken))
         t_head = time.perf_counter()
         with self.lock:
             due = self._push(prep, prep.embeddings, result)
+        if takes_velocity:  # a goal parsed for the model before a hot reload may lack one: it cannot be answered
+            for robot, *_ in (d for d in due if d[6] is None):
+                result.errors.append(StreamError(robot, "goal", "this model takes the robot's velocity: publish the "
+                                                 "goal with \"velocity\" (docs/api.md)", "goal.velocity"))
+            due = [d for d in due if d[6] is not None]
         if due:
             emb = np.stack([d[3] for d in due])  # (D, τP, E)
             goals = np.stack([d[4] for d in due]).astype(np.float32)  # (D, 2)
-            # A velocity model's goals all carry one (the parser refuses a goal without): (D, τP, 2), else none.
-            vel = np.stack([d[6] for d in due]).astype(np.float32) if due[0][6] is not None else None
+            vel = np.stack([d[6] for d in due]).astype(np.float32) if takes_velocity else None  # (D, τP, 2)
             actions = np.concatenate(
                 [decode(emb[s : s + self.max_batch], goals[s : s + self.max_batch]) if vel is None else
                  decode(emb[s : s + self.max_batch], goals[s : s + self.max_batch], vel[s : s + self.max_batch])

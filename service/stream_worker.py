@@ -102,7 +102,7 @@ class StreamWorker:
         self.processor = StreamProcessor(
             engine.encode, engine.decode, self.decode_frame,
             n_frames=self.contract.input.n_frames, dt=self.contract.dt, watchdog_s=zs.watchdog_s,
-            max_robots=zs.max_robots, max_batch=zs.stream_max_batch,
+            max_robots=zs.max_robots, max_batch=zs.stream_max_batch, takes_velocity=self.contract.takes_velocity,
         )
         self.processor.model = engine
 
@@ -114,7 +114,7 @@ class StreamWorker:
         """
         self.engine, self.contract = engine, engine.contract
         self.processor.set_model(engine.encode, engine.decode, engine, n_frames=engine.contract.input.n_frames,
-                                 dt=engine.contract.dt)
+                                 dt=engine.contract.dt, takes_velocity=engine.contract.takes_velocity)
         log.info("stream: %d robot window(s) restarted for the new model", len(self.processor.windows))
 
     # ---- intake (Zenoh's threads) --------------------------------------------------------------

@@ -304,7 +304,7 @@ class PolicyConfig:
     # an obstacle sometimes on the left and sometimes on the right into a path straight through it.
     modes: int = 1
     # The robot's own motion as an input: the odometry (v, ω) over each of the τP history frames' 4 Hz periods
-    # (:func:`training.dataset.windows.odometry_velocity`), normalized with the action limits like the actions.
+    # (:func:`export.contract.odometry_velocity`; ``WindowIndex.attach_velocity``), normalized like the actions.
     # A robot pressed against something sees τP identical frames, as does one waiting for a pedestrian; its
     # wheels' velocity tells them apart (the privileged driver stops stalling with it, docs/drive.md).
     velocity_input: bool = False

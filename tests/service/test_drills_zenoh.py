@@ -272,3 +272,31 @@ def test_stream_windows_restart_on_a_model_swap() -> None:
     for d in decisions:
         emb, head = d.actions[:, 0], d.actions[:, 1]
         assert np.all(head == 2000.0) and np.all(emb >= 2000.0), d.actions  # B's head on B's embeddings only
+
+
+def test_a_swap_to_a_velocity_model_waits_for_a_goal_with_the_velocity() -> None:
+    """Hot reload from a model without the velocity input to one with it: the held goal has no velocity, so the
+    robot gets an error naming ``goal.velocity`` (once a goal parsed before the swap arrives) and no trajectory,
+    never a crash; the next goal with its velocity is answered, and the head gets that velocity."""
+    n, dt = 6, 0.25
+    enc_a, dec_a = _pair(1000.0)
+    proc = StreamProcessor(enc_a, dec_a, _image, n_frames=n, dt=dt, watchdog_s=10.0)
+    seen: list[np.ndarray] = []
+
+    def dec_v(emb: np.ndarray, goal: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        seen.append(velocity.copy())
+        return dec_a(emb, goal)
+
+    def cam(i: int) -> CameraEvent:
+        return CameraEvent("r", b"id%d" % i, 100.0 + i * dt, HEADER, 100.0 + i * dt, 100.0 + i * dt)
+
+    assert len(proc.step([GoalEvent("r", np.array([2.0, 0.0], np.float32)), *[cam(i) for i in range(n)]]).decisions) == 1
+    proc.set_model(enc_a, dec_v, "V", n_frames=n, dt=dt, takes_velocity=True)
+    assert proc.windows["r"].goal is None  # the held goal lacks what the new head needs
+    stale_goal = GoalEvent("r", np.array([2.0, 0.0], np.float32))  # parsed for the old model, arriving now
+    out = proc.step([stale_goal, *[cam(i) for i in range(n, 2 * n)]])
+    assert out.decisions == [] and [e.field for e in out.errors] == ["goal.velocity"]
+    vel = np.tile(np.array([[0.5, 0.1]], np.float32), (n, 1))
+    out = proc.step([GoalEvent("r", np.array([2.0, 0.0], np.float32), velocity=vel), cam(2 * n)])
+    assert len(out.decisions) == 1 and len(seen) == 1
+    np.testing.assert_array_equal(seen[0], vel[None])
