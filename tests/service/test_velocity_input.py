@@ -229,3 +229,25 @@ def test_int8_keeps_the_velocity_inputs_first_layer_in_float(tiny_velocity_artif
     by_name = {n.name: n for n in g.node}
     assert all(name in by_name and not set(by_name[name].input) & dequantized for name in first)
     assert any(n.op_type == "Conv" and set(n.input) & dequantized for n in g.node)  # the rest is int8
+
+
+def test_vanp_data_request_writes_the_velocity_training_computes(tiny_artifact_data: Path) -> None:
+    """The request file's ``velocity`` is the window's own (``WindowIndex.attach_velocity``, in m/s and rad/s), to
+    its 6 written decimals, at a window whose history starts at the trajectory's first frame and at a later one."""
+    from export.contract import ActionSpec, denormalize_actions
+    from training.dataset.format import Dataset
+    from training.dataset.request import build_request
+    from training.dataset.windows import WindowConfig, WindowIndex
+
+    ds = Dataset.open(tiny_artifact_data)
+    tid = ds.ids[0]
+    spec = ActionSpec(action_min=tuple(ds.manifest.action_min), action_max=tuple(ds.manifest.action_max))
+    index = WindowIndex(ds, "all", WindowConfig(n_past=6, n_future=20, curate=False), spec)
+    index.attach_velocity()
+    for step in (5, 11):
+        body, _ = build_request(tiny_artifact_data, split="all", trajectory=tid, step=step)
+        center = index.cache.offsets[tid] + step
+        row = int(np.flatnonzero(index.centers == center)[0])
+        want = denormalize_actions(index.batch(np.array([row]), images=False)["velocity"][0], spec)  # (τP, 2)
+        np.testing.assert_allclose(np.asarray(body["velocity"]), want, atol=2e-6)
+        assert np.abs(want).max() > 0.05  # real motion, not the zeros of a robot at rest
