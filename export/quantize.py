@@ -57,6 +57,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -168,44 +169,39 @@ class _Reader:
         pass
 
 
-def output_layers(model: onnx.ModelProto) -> list[str]:
-    """Names of the quantizable nodes (Conv/MatMul/Gemm) nearest each graph output: the last layers."""
-    producer = {out: node for node in model.graph.node for out in node.output}
+def _nearest_quantizable(starts: list[str], step: Callable[[str], list[onnx.NodeProto]],
+                         onward: Callable[[onnx.NodeProto], Sequence[str]]) -> list[str]:
+    """Walk the graph from tensors ``starts`` (``step``: a tensor's next nodes; ``onward``: a node's next tensors)
+    and return the names of the first quantizable nodes (Conv/MatMul/Gemm) met on each path."""
     found: list[str] = []
     seen: set[int] = set()
-    stack = [o.name for o in model.graph.output]
+    stack = list(starts)
     while stack:
-        tensor = stack.pop()
-        node = producer.get(tensor)
-        if node is None or id(node) in seen:
-            continue
-        seen.add(id(node))
-        if node.op_type in INT8_OPS:
-            found.append(node.name)
-            continue  # stop here: everything upstream may be quantized
-        stack.extend(node.input)
-    return found
-
-
-def input_layers(model: onnx.ModelProto, name: str) -> list[str]:
-    """Names of the quantizable nodes (Conv/MatMul/Gemm) nearest the graph input ``name``: its first layers."""
-    consumers: dict[str, list[onnx.NodeProto]] = {}
-    for node in model.graph.node:
-        for i in node.input:
-            consumers.setdefault(i, []).append(node)
-    found: list[str] = []
-    seen: set[int] = set()
-    stack = [name]
-    while stack:
-        for node in consumers.get(stack.pop(), []):
+        for node in step(stack.pop()):
             if id(node) in seen:
                 continue
             seen.add(id(node))
             if node.op_type in INT8_OPS:
                 found.append(node.name)
-                continue  # stop here: everything downstream may be quantized
-            stack.extend(node.output)
+                continue  # stop here: everything beyond may be quantized
+            stack.extend(onward(node))
     return found
+
+
+def output_layers(model: onnx.ModelProto) -> list[str]:
+    """Names of the quantizable nodes nearest each graph output: the last layers."""
+    producer = {out: node for node in model.graph.node for out in node.output}
+    return _nearest_quantizable([o.name for o in model.graph.output],
+                                lambda t: [producer[t]] if t in producer else [], lambda n: n.input)
+
+
+def input_layers(model: onnx.ModelProto, name: str) -> list[str]:
+    """Names of the quantizable nodes nearest the graph input ``name``: its first layers."""
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for i in node.input:
+            consumers.setdefault(i, []).append(node)
+    return _nearest_quantizable([name], lambda t: consumers.get(t, []), lambda n: n.output)
 
 
 @dataclass(frozen=True)

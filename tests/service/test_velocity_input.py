@@ -157,9 +157,10 @@ def test_a_model_without_the_input_ignores_a_velocity_sent_anyway(tiny_artifact_
 def test_a_velocity_model_drives_alike_through_zenoh_http_and_in_process(tiny_velocity_artifact: Path,
                                                                            tmp_path: Path) -> None:
     """Lockstep over the live Zenoh stream (the velocity sent with each slot's goal) and over HTTP: the same commands
-    within 1e-4 over 40 ticks (in process: its first answers). A goal message without the velocity is refused naming the field."""
+    within 1e-4 over 40 ticks (in process: its first answers). A goal message without the velocity is refused naming the
+    field; predict and goal queries carry it."""
     pytest.importorskip("zenoh")
-    from service.client import ZenohClient
+    from service.client import HttpClient, VanpError, ZenohClient
     from training.evaluation.drive.goals import expert_reference
     from training.evaluation.drive.harness import DriveConfig, drive
     from training.evaluation.drive.transports import (
@@ -199,7 +200,20 @@ def test_a_velocity_model_drives_alike_through_zenoh_http_and_in_process(tiny_ve
             with ZenohClient("no-velocity", connect=[node.address], mode="client") as client:
                 client.send_goal(3.0, 0.1)
                 err = client.next_error(timeout=20.0)
+                # The query paths, as a robot's client calls them: a predict query with the velocity answers as
+                # HTTP does, one without is refused naming it; a goal query with the velocity is acknowledged.
+                jpegs = [jpeg for _, jpeg, _ in z.observations[:6]]
+                vel = [[0.0, 0.0], [0.3, 0.1], [0.5, 0.1], [0.6, 0.0], [0.6, -0.1], [0.6, 0.0]]
+                by_query = client.predict(jpegs, (3.0, 0.1), velocity=vel)
+                with HttpClient(http.address) as hc:
+                    by_http = hc.predict(jpegs, (3.0, 0.1), velocity=vel)
+                np.testing.assert_allclose(by_query.linear, by_http.linear, atol=1e-6)
+                with pytest.raises(VanpError) as refused:
+                    client.predict(jpegs, (3.0, 0.1))
+                assert refused.value.field == "velocity"
+                ack = client.set_goal(3.0, 0.1, velocity=vel)
             assert err["field"] == "goal.velocity" and "velocity" in err["detail"], err
+            assert ack["goal"]["distance"] == 3.0 and abs(ack["goal"]["bearing"] - 0.1) < 1e-6  # float32 goal
         finally:
             http.stop()
     finally:
