@@ -167,22 +167,34 @@ def test_32_concurrent_clients_all_get_their_own_answer(http_server: ServerProce
             assert r.status_code == 200, r.text
             return i, r.json()
 
+    # Coalescing is a property of load: on 2 shared cores a burst can, now and then, be decoded and run one request
+    # at a time (each decode ends after the previous run), and then every request rightly runs alone. So the burst
+    # is repeated (each one fully checked) until one of them has coalesced; five bursts served one by one would
+    # mean the batcher never batches HTTP requests.
     prober = threading.Thread(target=probe)
     prober.start()
+    bursts: list[tuple[float, float]] = []  # (requests, batches) per burst
     try:
-        with concurrent.futures.ThreadPoolExecutor(32) as pool:
-            answers = list(pool.map(one, range(32)))
+        for _ in range(5):
+            ready.reset()
+            with concurrent.futures.ThreadPoolExecutor(32) as pool:
+                answers = list(pool.map(one, range(32)))
+            assert len(answers) == 32
+            for i, ans in answers:
+                ref = reference[i % len(windows)]
+                np.testing.assert_allclose(ans["linear"], ref["linear"], atol=1e-5)
+                np.testing.assert_allclose(ans["angular"], ref["angular"], atol=1e-5)
+            count = _metric(client, "vanp_batch_size_count") - before[0]
+            total = _metric(client, "vanp_batch_size_sum") - before[1]
+            before = before[0] + count, before[1] + total
+            bursts.append((total, count))
+            assert total == 32, f"every request is run exactly once: {bursts}"
+            if count < total:
+                break
     finally:
         stop.set()
         prober.join(30)
-    assert len(answers) == 32
-    for i, ans in answers:
-        ref = reference[i % len(windows)]
-        np.testing.assert_allclose(ans["linear"], ref["linear"], atol=1e-5)
-        np.testing.assert_allclose(ans["angular"], ref["angular"], atol=1e-5)
-    count = _metric(client, "vanp_batch_size_count") - before[0]
-    total = _metric(client, "vanp_batch_size_sum") - before[1]
-    assert total == 32 and count < 32, "concurrent requests should have been coalesced into batches"
+    assert bursts[-1][1] < bursts[-1][0], f"concurrent requests should have been coalesced into batches: {bursts}"
     # Liveness never waits behind inference (generous bound: 2 shared cores, other tests running).
     assert health_ms and max(health_ms) < 2000, health_ms
 
