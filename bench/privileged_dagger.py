@@ -41,8 +41,10 @@ TAU_P, HORIZON, HIDDEN = 6, 20, 256
 BC_SEED, VAL_SEED = 7, 6
 
 
-def run_world(seed: int, ticks: int, spec, policy=None, beta: float = 1.0) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
-    """One world driven by the expert (``policy`` None) or the policy/expert mixture -> (windows, targets)."""
+def run_world(seed: int, ticks: int, spec, policy=None, beta: float = 1.0,  # noqa: ANN001
+              margins: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One world driven by the expert (``policy`` None) or the policy/expert mixture -> (windows, targets);
+    ``margins``: the expert's ``static_margin`` / ``ped_margin`` (None: its defaults)."""
     import torch
 
     from export.contract import denormalize_actions, normalize_actions
@@ -54,7 +56,7 @@ def run_world(seed: int, ticks: int, spec, policy=None, beta: float = 1.0) -> tu
 
     world = World()
     world.reset(seed)
-    expert = Expert.for_world(world)
+    expert = Expert.for_world(world, **(margins or {}))
     coin = np.random.default_rng(np.random.SeedSequence([seed, 0xDA66E2]))  # the mixture's coin, as dagger_run's
     draws = np.random.default_rng(np.random.SeedSequence([seed, 0x60A1]))  # training's L per tick
     vel, rays, peds, labels, goals = [], [], [], [], []
@@ -130,6 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ticks", type=int, default=80)
     p.add_argument("--select", choices=("val", "last"), default="val",
                    help="keep the epoch with the lowest validation MSE on expert worlds (default) or the last one")
+    p.add_argument("--expert-margin", type=float, nargs=2, metavar=("STATIC_M", "PEDESTRIAN_M"),
+                   help="the expert's DWA clearance margins for labels and its own driving (default: 0.05 0.10)")
     p.add_argument("--inputs", help="comma list of the input groups the MLP sees, goal among them (an ablation; "
                    "default: all of training.evaluation.privileged.FEATURE_GROUPS)")
     args = p.parse_args(argv)
@@ -161,9 +165,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"bench/privileged_dagger.py: --inputs: {exc}", file=sys.stderr)
             return 2
     spec, out, t0 = contract.actions, Path(args.out), time.perf_counter()
+    margins = dict(zip(("static_margin", "ped_margin"), args.expert_margin, strict=True)) if args.expert_margin else None
 
     def runs(seed: int, n: int, policy=None, beta: float = 1.0) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
-        parts = [run_world(world_seed(seed, i), args.ticks, spec, policy, beta) for i in range(n)]
+        parts = [run_world(world_seed(seed, i), args.ticks, spec, policy, beta, margins) for i in range(n)]
         return np.concatenate([a for a, _ in parts]), np.concatenate([b for _, b in parts])
 
     def save(model, stage: str, info: dict) -> None:  # noqa: ANN001

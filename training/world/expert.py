@@ -37,6 +37,8 @@ GOAL_TOLERANCE = 0.7  # m
 STUCK_TICKS = 12  # 3 s at 4 Hz
 STUCK_PROGRESS = 0.5  # m moved in STUCK_TICKS / m of cost-to-go gained in LIVELOCK_TICKS
 LIVELOCK_TICKS = 32  # 8 s
+STATIC_MARGIN = 0.05  # m: a DWA rollout closer than this to a static surface is rejected
+PED_MARGIN = 0.10  # m: ... or than this to a pedestrian's prediction
 
 
 class GridPlanner:
@@ -174,10 +176,13 @@ class Expert:
     """Privileged driver (sees ground truth, like a human teleoperator) producing 4 Hz commands."""
 
     def __init__(self, static: StaticMap, robot: Robot, crowd: Crowd, rng: np.random.Generator,
-                 goals: np.ndarray | None = None) -> None:
+                 goals: np.ndarray | None = None, static_margin: float = STATIC_MARGIN,
+                 ped_margin: float = PED_MARGIN) -> None:
         """``goals``: far goals to visit in order (a ``World``'s ``far_goals``); once they are used up, or
         without them, goals are drawn ahead of the robot as it goes. ``static`` is what the expert sees:
-        every surface, unmapped obstacles included (it is privileged, like a human teleoperator)."""
+        every surface, unmapped obstacles included (it is privileged, like a human teleoperator).
+        ``static_margin`` / ``ped_margin``: the clearance (m) below which a rollout is rejected."""
+        self.static_margin, self.ped_margin = static_margin, ped_margin
         self._queue = [np.asarray(g, np.float64) for g in (goals if goals is not None else [])]
         self.static = static
         self.robot = robot
@@ -203,9 +208,11 @@ class Expert:
         return self.field.goal
 
     @classmethod
-    def for_world(cls, world) -> Expert:  # noqa: ANN001 - training.world.env.World (a circular import)
-        """The expert of a reset ``World``: its full static view, robot, crowd, expert stream and far goals."""
-        return cls(world.layout.static, world.robot, world.crowd, world.streams["expert"], goals=world.far_goals)
+    def for_world(cls, world, **margins: float) -> Expert:  # noqa: ANN001 - training.world.env.World (a circular import)
+        """The expert of a reset ``World``: its full static view, robot, crowd, expert stream and far goals
+        (``margins``: ``static_margin`` / ``ped_margin``)."""
+        return cls(world.layout.static, world.robot, world.crowd, world.streams["expert"], goals=world.far_goals,
+                   **margins)
 
     def _new_goal(self) -> None:
         pose = self.robot.pose
@@ -304,7 +311,13 @@ class Expert:
             ped_clear = (gap - lim.radius - PED_RADIUS).min(axis=(0, 2))  # (K,)
         else:
             ped_clear = np.full(k, 10.0)
-        feasible = (static_clear > 0.05) & (ped_clear > 0.10)
+        # A cautious expert (margins above the defaults) falls back to the default margins where nothing keeps its
+        # own: in a passage narrower than its margins allow it drives as the default expert does, not stops.
+        sm, pm = self.static_margin, self.ped_margin
+        feasible = (static_clear > sm) & (ped_clear > pm)
+        if not feasible.any() and (sm > STATIC_MARGIN or pm > PED_MARGIN):
+            sm, pm = min(sm, STATIC_MARGIN), min(pm, PED_MARGIN)
+            feasible = (static_clear > sm) & (ped_clear > pm)
         end = traj[-1]  # (K, 2)
         # Best cost-to-go along the rollout, not at its end: near the goal, rollouts pass it and overshoot.
         progress = field.at(traj).min(axis=0)  # (K,)
@@ -324,8 +337,8 @@ class Expert:
         if feasible.any():
             best = int(np.argmin(np.where(feasible, cost, np.inf)))
         else:  # nothing is safe for 2 s: keep the most room from pedestrians among statically safe rollouts ...
-            room = np.minimum(static_clear - 0.05, ped_clear - 0.10)
-            static_ok = static_clear > 0.05
+            room = np.minimum(static_clear - sm, ped_clear - pm)
+            static_ok = static_clear > sm
             if static_ok.any():
                 best = int(np.argmax(np.where(static_ok, room, -np.inf)))
             else:  # ... or brake (v = 0) with the turn that keeps the most room from static surfaces. Driving
