@@ -142,6 +142,7 @@ class Engine:
         self.path = path
         self.load_seconds = load_seconds
         self.warmup_seconds = 0.0
+        self.run_ms: float | None = None  # a warm batch-1 run (median of 3; :meth:`time_single`), None until timed
         self.metadata = dict(metadata or {})
         self._policy_inputs = {i.name for i in policy.get_inputs()}
         io = contract.io
@@ -219,6 +220,19 @@ class Engine:
                 self.decode(np.repeat(emb[:, None], c.input.n_frames, axis=1), goal, velocity)  # (B, τP, E)
         self.warmup_seconds = time.perf_counter() - t0
         return self.warmup_seconds
+
+    def time_single(self, runs: int = 3) -> float:
+        """Median milliseconds of ``runs`` warm batch-1 runs on dummy inputs (kept as :attr:`run_ms`)."""
+        frames = np.zeros((1, *self.contract.frames_shape), np.uint8)  # (1, τP, H, W, 3)
+        goal = np.asarray([[1.0, 0.0]], np.float32)  # (1, 2)
+        velocity = self._dummy_velocity(1)
+        ms = []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            self.predict(frames, goal, velocity)
+            ms.append((time.perf_counter() - t0) * 1e3)
+        self.run_ms = float(np.median(ms))
+        return self.run_ms
 
     def tune_batch(self, max_batch: int, **timing: Any) -> tuple[int, dict[int, float]]:
         """Most efficient batch size up to ``max_batch`` on this machine (see ``service.batching``)."""

@@ -8,8 +8,9 @@ the state and its background model loading (:mod:`service.state`), the body-limi
 middleware (:mod:`service.middleware`), the error renderers (:mod:`service.errors`) and the OpenAPI
 schema, which describes the loaded model's frame count once it is known.
 
-Inference never runs on the event loop: decoding goes to the threadpool and model runs go through
-the micro-batcher's worker threads (:mod:`service.predict`).
+Under load inference never runs on the event loop: decoding goes to the threadpool and model runs go
+through the micro-batcher's worker threads (:mod:`service.predict`). A lone request to a fast model is
+the exception (:mod:`service.inline`).
 """
 
 from __future__ import annotations

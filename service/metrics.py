@@ -37,6 +37,9 @@ class ServiceMetrics:
         )
         self.batch_size = Histogram("vanp_batch_size", "requests per inference batch", buckets=BATCH_BUCKETS, registry=r)
         self.queue_depth = Gauge("vanp_queue_depth", "requests waiting for inference", registry=r)
+        self.predict_path = Counter("vanp_http_predict_path", "HTTP /predict requests by where they were decoded "
+                                    "(inline: on the event loop, service/inline.py; thread: a worker thread)", ["path"],
+                                    registry=r)
         self.input_errors = Counter("vanp_input_errors", "requests refused for bad input, by field", ["field"],
                                     registry=r)
         self.model_load = Gauge("vanp_model_load_seconds", "seconds to load the model (sessions + contract)",

@@ -8,7 +8,8 @@
   ``waypoints``, ``model``, ``request_id``, ``timing_ms``), and the stream's stop answer.
 
 :class:`Predictor` strings them together: :meth:`Predictor.answer` blocks (Zenoh's worker threads),
-:meth:`Predictor.answer_async` awaits (HTTP; decoding runs in a worker thread, never on the event loop).
+:meth:`Predictor.answer_async` awaits (HTTP; decoding runs in a worker thread, except for a lone request to a
+fast model, which :mod:`service.inline` lets run on the event loop).
 
 Micro-batching: requests go into a thread-safe queue; worker threads take the first waiting request,
 gather more until ``max_batch`` or until the first one has waited ``max_wait_s``, stack them, run the
@@ -40,6 +41,7 @@ import numpy as np
 from export.contract import Contract, ModelInfo, denormalize_actions, integrate_unicycle
 from service.decode import inputs_from_parts, parse_predict_json, validate_goal
 from service.errors import QueueFullError
+from service.inline import InlineGate
 from service.schemas import PredictInputs
 from service.settings import Settings
 
@@ -117,6 +119,9 @@ class Predictor:
         self.engine = engine
         self.contract = engine.contract
         self.settings = settings
+        self.metrics = metrics
+        fast = engine.run_ms is not None and engine.run_ms <= settings.inline_max_ms
+        self.inline = InlineGate(enabled=settings.inline_max_ms > 0 and fast)
         self.batcher = MicroBatcher(
             engine.predict, max_batch=max_batch or settings.max_batch, max_wait_s=settings.max_wait_ms / 1e3,
             workers=settings.workers, max_queue=settings.max_queue, metrics=metrics,
@@ -168,10 +173,25 @@ class Predictor:
 
     async def answer_async(self, parse: Callable[[], PredictInputs], limiter: CapacityLimiter,
                            arrived: float | None = None) -> dict[str, Any]:
-        """Awaitable: one thread hop decodes (and runs, when the batcher is idle); otherwise await the batch."""
+        """Awaitable: one thread hop decodes (and runs, when the batcher is idle); otherwise await the batch.
+        A lone request to a fast model decodes and runs on the event loop instead (:mod:`service.inline`)."""
         arrived = time.perf_counter() if arrived is None else arrived
-        inputs, decoding, decoded, result = await anyio.to_thread.run_sync(
-            self._decode_then_run_if_idle, parse, limiter=limiter)
+        gate = self.inline
+        gate.enter()
+        try:
+            inline = gate.allows()
+            if inline:
+                await asyncio.sleep(0)  # requests that came with this one count themselves first
+                inline = gate.allows()
+            if self.metrics is not None:
+                self.metrics.predict_path.labels(path="inline" if inline else "thread").inc()
+            if inline:
+                inputs, decoding, decoded, result = self._decode_then_run_if_idle(parse)
+            else:
+                inputs, decoding, decoded, result = await anyio.to_thread.run_sync(
+                    self._decode_then_run_if_idle, parse, limiter=limiter)
+        finally:
+            gate.leave()
         if result is None:
             result = await asyncio.wrap_future(self.batcher.submit(inputs.frames, inputs.goal, inputs.velocity))
         return self._encode(inputs, result, arrived, decoding, decoded)

@@ -81,6 +81,8 @@ def prepare_engine(engine: Engine, settings: Settings) -> int:
     """Warm ``engine`` up and pick its micro-batch limit (autotuned when enabled) -> max batch."""
     if settings.warmup:
         engine.warmup(tuple(sorted({1, settings.max_batch})))
+        if settings.inline_max_ms > 0:  # whether a lone HTTP request may run on the event loop (service/inline.py)
+            engine.time_single()
     max_batch = settings.max_batch
     if settings.batch_autotune and settings.max_batch > 1:
         max_batch, seconds = engine.tune_batch(settings.max_batch)

@@ -41,18 +41,28 @@ FORM_FIELDS = ("frames", "distance", "bearing", "request_id", "velocity")
 MAX_FORM_FIELD_BYTES = 64 * 1024
 
 
-async def get_state(request: Request) -> ServiceState:  # async: a sync dependency costs a thread hop
-    """The app's :class:`ServiceState`."""
+def state_of(request: Request) -> ServiceState:
+    """The app's :class:`ServiceState` (a plain function: the dependencies below call it, not ``Depends``)."""
     state: ServiceState = request.app.state.vanp
     return state
 
 
+async def get_state(request: Request) -> ServiceState:  # async: a sync dependency costs a thread hop
+    """The app's :class:`ServiceState`."""
+    return state_of(request)
+
+
 StateDep = Annotated[ServiceState, Depends(get_state)]
 
+# ready_predictor and require_token read the state from the request themselves rather than depend on StateDep:
+# FastAPI resolves every sub-dependency of every request anew, and the nested tree cost /predict about 50 µs
+# per request (bench/run.py http, the small model's HTTP overhead).
 
-async def ready_predictor(state: StateDep) -> Predictor:
+
+async def ready_predictor(request: Request) -> Predictor:
     """The predictor once the model is ready; 503 (``Retry-After: 1``) before. The request keeps this one
     to its end, whatever a hot reload swaps in meanwhile (:mod:`service.reload`)."""
+    state = state_of(request)
     predictor = state.slot.current if state.ready else None
     if predictor is None:
         raise ApiError(503, f"model not ready ({state.error or state.status})", headers={"Retry-After": "1"})
@@ -62,9 +72,9 @@ async def ready_predictor(state: StateDep) -> Predictor:
 ReadyDep = Annotated[Predictor, Depends(ready_predictor)]
 
 
-async def require_token(state: StateDep, authorization: Annotated[str | None, Header()] = None) -> None:
+async def require_token(request: Request, authorization: Annotated[str | None, Header()] = None) -> None:
     """401 unless ``Authorization: Bearer <token>`` matches ``VANP_TOKEN`` (constant-time); open when unset."""
-    token = state.settings.token
+    token = state_of(request).settings.token
     if token is None:
         return
     scheme, _, value = (authorization or "").partition(" ")
@@ -118,9 +128,10 @@ async def metrics(state: StateDep) -> Response:
 
 @router.post("/predict", tags=["inference"], dependencies=auth, response_model=PredictResponse,
              responses=error_responses(400, 401, 413, 415, 422, 503))
-async def predict(request: Request, state: StateDep, predictor: ReadyDep) -> PredictResponse:
+async def predict(request: Request, predictor: ReadyDep) -> Response:
     """Six frames (oldest first) + a polar goal -> 20 (linear m/s, angular rad/s) commands and waypoints."""
     arrived = time.perf_counter()
+    state = state_of(request)
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     try:
         if ctype == "multipart/form-data":
@@ -134,13 +145,16 @@ async def predict(request: Request, state: StateDep, predictor: ReadyDep) -> Pre
     except InputError as exc:
         state.metrics.input_errors.labels(field=exc.field.split("[")[0].split(".")[0]).inc()
         raise
-    return PredictResponse.model_validate(answer)
+    # Serialized here, once, by the schema's own serializer: returned as a model, FastAPI would validate and
+    # serialize the answer a second time (``response_model`` still documents it in the OpenAPI schema).
+    return Response(PredictResponse.model_validate(answer).model_dump_json(), media_type="application/json")
 
 
 async def _read_multipart(request: Request, predictor: Predictor, settings: Settings) -> Callable[[], PredictInputs]:
     """multipart/form-data: ``frames`` x τP files (oldest first), ``distance``, ``bearing``, optional ``request_id``.
 
-    Reads and checks the form on the event loop; returns the (CPU-bound) decoding for a worker thread.
+    Reads and checks the form on the event loop; returns the (CPU-bound) decoding for a worker thread (or the
+    event loop, for a lone request to a fast model: :mod:`service.inline`).
     """
     n = predictor.contract.input.n_frames
     try:

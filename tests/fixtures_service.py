@@ -171,8 +171,10 @@ def http_server(served_model: ServedModel, tmp_path_factory: pytest.TempPathFact
     """A real uvicorn process serving ``served_model`` on a free port (shared by the HTTP tests)."""
     log_path = tmp_path_factory.mktemp("http_server") / "server.log"
     # Autotuning off: the tests exercise coalescing itself, whatever this machine's best batch size is.
+    # Inline answering whatever this machine's speed (its 5 ms default could go either way on a slow CI machine):
+    # lone requests take the event-loop path, bursts the threads (tests/service/test_inline.py).
     env = {"VANP_MAX_BATCH": "8", "VANP_MAX_WAIT_MS": "2", "VANP_BATCH_AUTOTUNE": "false", "VANP_TOKEN": TEST_TOKEN,
-           "VANP_MAX_BODY_BYTES": str(TEST_MAX_BODY), "VANP_INTRA_OP_THREADS": "1"}
+           "VANP_MAX_BODY_BYTES": str(TEST_MAX_BODY), "VANP_INTRA_OP_THREADS": "1", "VANP_INLINE_MAX_MS": "100"}
     server = start_server(served_model.artifact, log_path, env=env)
     yield server
     rc = stop_server(server)

@@ -121,7 +121,9 @@ def test_http_request_crosses_at_most_five_files_once(engine: Engine, served_mod
         answer = http.post("/predict", json=body)
         recorder.recording = False
     assert answer.status_code == 200 and len(answer.json()["linear"]) == engine.contract.actions.horizon
-    path = recorder.path(start="service/routes.py", skip=("service/middleware.py", "service/metrics.py"))
+    # Bookkeeping that never touches a frame: the request metrics and the inline gate's in-flight count.
+    path = recorder.path(start="service/routes.py",
+                         skip=("service/middleware.py", "service/metrics.py", "service/inline.py"))
     assert path[:3] == ["service/routes.py", "service/predict.py", "service/decode.py"], path
     assert "service/engine.py" in path and path[-1] == CONTRACT, path  # ... the answer's units last
     print("HTTP path:", path)
