@@ -11,7 +11,9 @@ an in-process onnxruntime session with the same thread settings:
    of uniform noise (the entropy decoder's worst case, ~16 KB each). Two clients: the standard
    library's ``http.client`` on a keep-alive connection sending the pre-encoded body (the service's
    own overhead, as load generators such as wrk or perf_analyzer measure it) and ``httpx`` with
-   ``json=body`` (the project's robot-side client, its JSON encoding included);
+   ``json=body`` (the project's robot-side client, its JSON encoding included). The stdlib client also
+   posts, in the same rounds, to a server with ``VANP_INLINE_MAX_MS=0`` (every request decoded in a worker
+   thread): the side-by-side baseline of inline answering (``service/inline.py``);
 2. concurrency 16: bursts of requests against three servers, interleaved burst by burst: the default
    (the service's settings: max batch 8 with warm-up autotuning, 1 ms wait), batching forced to 8 (autotune off), and no
    batching (max batch 1); throughput, p50/p99, and the worst ``/healthz`` latency during the bursts
@@ -251,6 +253,9 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
         "forced": start_server(artifact, logs / "forced.log", env={**env, "VANP_BATCH_AUTOTUNE": "false"}),
         "single": start_server(artifact, logs / "single.log", env={**env, "VANP_MAX_BATCH": "1", "VANP_MAX_WAIT_MS": "0"}),
     }
+    # The baseline of inline answering (service/inline.py), timed in the same shuffled rounds: every request
+    # decoded in a worker thread, as before it existed. Latency rounds only.
+    threaded = start_server(artifact, logs / "threaded.log", env={**env, "VANP_INLINE_MAX_MS": "0"})
     batched = servers["auto"]
     try:
         client = httpx.Client(base_url=batched.url, timeout=120.0)
@@ -267,6 +272,7 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
 
             variants[f"{kind} decode+run"] = decode_and_run
             variants[f"{kind} http stdlib"] = _stdlib_poster(batched.url, raw)
+            variants[f"{kind} http stdlib threaded"] = _stdlib_poster(threaded.url, raw)
             if kind == "world":  # one direct run per round serves both bodies: same graph, same shapes
                 variants["direct"] = lambda feeds=feeds: sess.run(["actions"], feeds)
             variants[f"{kind} http httpx"] = lambda b=b: client.post("/predict", json=b).raise_for_status()
@@ -293,6 +299,9 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
                 row[cl] = {"http_p50_ms": h50 * 1e3, "http_p99_ms": percentile(t, 99) * 1e3,
                            "overhead_p50_ms": (h50 - d50) * 1e3, "overhead_p50_pct": 100 * (h50 - d50) / d50,
                            "http_stack_p50_ms": (h50 - dr50) * 1e3}
+            t50 = median(times[f"{kind} http stdlib threaded"])
+            row["stdlib"]["threaded_http_p50_ms"] = t50 * 1e3  # VANP_INLINE_MAX_MS=0, same rounds
+            row["stdlib"]["threaded_overhead_p50_ms"] = (t50 - d50) * 1e3
             latency[kind] = row
         # Concurrency 16, bursts interleaved between the two servers.
         n = (24 if heavy else 48) if quick else (48 if heavy else 160)
@@ -321,7 +330,7 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
             concurrency[f"{key}_p99_ratio"] = concurrency[key]["p99_ms"] / concurrency["single"]["p99_ms"]
         rss = {key: _rss(server.proc.pid) for key, server in servers.items()}
     finally:
-        for server in servers.values():
+        for server in (*servers.values(), threaded):
             stop_server(server)
     return {"latency": latency, "concurrency16": concurrency, "rss_mib": rss, "requests_per_burst": n,
             "bursts": bursts}
@@ -372,6 +381,13 @@ def run(quick: bool) -> dict[str, Any]:
         refs.append(f"{name.split()[0]} {r['matmul_gflops']:.0f}")
     print(table(rows, list(rows[0])))
     print(f"matmul reference during the latency rounds (GFLOP/s): {', '.join(refs)}")
+    print()
+    inl = [{"model": name, "frames": kind, "HTTP p50 ms (default)": r["latency"][kind]["stdlib"]["http_p50_ms"],
+            "HTTP p50 ms (VANP_INLINE_MAX_MS=0)": r["latency"][kind]["stdlib"]["threaded_http_p50_ms"],
+            "overhead p50 ms (default)": r["latency"][kind]["stdlib"]["overhead_p50_ms"],
+            "overhead p50 ms (VANP_INLINE_MAX_MS=0)": r["latency"][kind]["stdlib"]["threaded_overhead_p50_ms"]}
+           for name, r in result["models"].items() for kind in ("world", "noise")]
+    print(table(inl, list(inl[0])))
     print()
     print(table(crows, list(crows[0])))
     return result

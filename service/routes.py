@@ -55,8 +55,7 @@ async def get_state(request: Request) -> ServiceState:  # async: a sync dependen
 StateDep = Annotated[ServiceState, Depends(get_state)]
 
 # ready_predictor and require_token read the state from the request themselves rather than depend on StateDep:
-# FastAPI resolves every sub-dependency of every request anew, and the nested tree cost /predict about 50 µs
-# per request (bench/run.py http, the small model's HTTP overhead).
+# FastAPI solves every sub-dependency of every request anew, so a flat tree is the cheaper one on the hot path.
 
 
 async def ready_predictor(request: Request) -> Predictor:
