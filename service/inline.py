@@ -9,6 +9,8 @@ request run inline when all of these hold:
 
 - the model is fast: its warm-up batch-1 run took at most ``Settings.inline_max_ms`` (the event loop is
   blocked for that long plus the decode; 0 turns inline answering off), so a ResNet-50 never runs inline;
+- the request is small: a declared ``Content-Length`` of at most :data:`MAX_BODY_BYTES` (six camera-sized JPEGs,
+  base64 included; a request of six 16-megapixel frames, allowed by the input limits, decodes in a thread);
 - no other HTTP inference request is in flight, counted from each request's arrival at the route;
 - none has overlapped another for :data:`COOLDOWN_S`: once traffic is concurrent, every request takes the
   thread path (decode overlapping inference, micro-batching) until it has been sequential for that long.
@@ -24,6 +26,8 @@ import time
 
 #: Seconds without overlapping requests before lone ones run inline again.
 COOLDOWN_S = 1.0
+#: Largest request body (bytes, as declared by Content-Length) that may be decoded on the event loop.
+MAX_BODY_BYTES = 512 * 1024
 
 
 class InlineGate:
@@ -44,6 +48,7 @@ class InlineGate:
         """A request that :meth:`enter`-ed is done (answered or failed)."""
         self.in_flight -= 1
 
-    def allows(self) -> bool:
-        """Whether the request now in flight, alone, may run inline."""
-        return self.enabled and self.in_flight == 1 and time.monotonic() - self._overlap_at >= COOLDOWN_S
+    def allows(self, body_bytes: int | None) -> bool:
+        """Whether the request now in flight, of ``body_bytes`` (None: not declared), alone, may run inline."""
+        return (self.enabled and body_bytes is not None and body_bytes <= MAX_BODY_BYTES and self.in_flight == 1
+                and time.monotonic() - self._overlap_at >= COOLDOWN_S)

@@ -172,17 +172,18 @@ class Predictor:
         return self.answer(functools.partial(self.decode_json, body or b""), arrived)
 
     async def answer_async(self, parse: Callable[[], PredictInputs], limiter: CapacityLimiter,
-                           arrived: float | None = None) -> dict[str, Any]:
+                           arrived: float | None = None, body_bytes: int | None = None) -> dict[str, Any]:
         """Awaitable: one thread hop decodes (and runs, when the batcher is idle); otherwise await the batch.
-        A lone request to a fast model decodes and runs on the event loop instead (:mod:`service.inline`)."""
+        A lone, small (``body_bytes``) request to a fast model decodes and runs on the event loop instead
+        (:mod:`service.inline`)."""
         arrived = time.perf_counter() if arrived is None else arrived
         gate = self.inline
         gate.enter()
         try:
-            inline = gate.allows()
+            inline = gate.allows(body_bytes)
             if inline:
                 await asyncio.sleep(0)  # requests that came with this one count themselves first
-                inline = gate.allows()
+                inline = gate.allows(body_bytes)
             if self.metrics is not None:
                 self.metrics.predict_path.labels(path="inline" if inline else "thread").inc()
             if inline:

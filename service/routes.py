@@ -140,7 +140,9 @@ async def predict(request: Request, predictor: ReadyDep) -> Response:
         else:
             raise ApiError(415, f"Content-Type {ctype!r} is not accepted; send application/json "
                                 "or multipart/form-data")
-        answer = await predictor.answer_async(parse, state.decode_limiter, arrived)
+        declared = request.headers.get("content-length", "")  # the middleware has refused a malformed one
+        answer = await predictor.answer_async(parse, state.decode_limiter, arrived,
+                                              int(declared) if declared.isdigit() else None)
     except InputError as exc:
         state.metrics.input_errors.labels(field=exc.field.split("[")[0].split(".")[0]).inc()
         raise

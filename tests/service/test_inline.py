@@ -3,20 +3,23 @@
 - The gate: one request in flight passes; a second in flight closes it for the cooldown; it reopens after.
 - The predictor enables it only for a model whose warm batch-1 run is within ``inline_max_ms``, never with 0.
 - Real uvicorn processes: lone requests are answered inline (``vanp_http_predict_path_total``) with answers
-  bit-identical to a server whose inline answering is off; a concurrent burst goes to the worker threads.
+  bit-identical to a server whose inline answering is off; a lone request with a large body, and a concurrent
+  burst, go to the worker threads.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import json
 import re
 import threading
+import time
 from pathlib import Path
 
 import httpx
 import pytest
 
-from service.inline import COOLDOWN_S, InlineGate
+from service.inline import COOLDOWN_S, MAX_BODY_BYTES, InlineGate
 from tests.fixtures_service import (
     TEST_TOKEN,
     ServedModel,
@@ -41,22 +44,25 @@ def test_gate_opens_for_a_lone_request_and_closes_for_the_cooldown_after_overlap
                                                                                 ) -> None:
     clock = Clock()
     monkeypatch.setattr("service.inline.time.monotonic", clock)
+    small = 40_000
     gate = InlineGate(enabled=True)
     gate.enter()
-    assert gate.allows()
+    assert gate.allows(small)
+    assert gate.allows(MAX_BODY_BYTES) and not gate.allows(MAX_BODY_BYTES + 1), "large bodies decode in a thread"
+    assert not gate.allows(None), "a body of undeclared size decodes in a thread"
     gate.enter()  # a second request while the first is in flight
-    assert not gate.allows()
+    assert not gate.allows(small)
     gate.leave()
-    assert not gate.allows(), "alone again, but traffic was concurrent a moment ago"
+    assert not gate.allows(small), "alone again, but traffic was concurrent a moment ago"
     clock.now += COOLDOWN_S * 0.9
-    assert not gate.allows()
+    assert not gate.allows(small)
     clock.now += COOLDOWN_S * 0.2
-    assert gate.allows()
+    assert gate.allows(small)
     gate.leave()
     assert gate.in_flight == 0
     off = InlineGate(enabled=False)
     off.enter()
-    assert not off.allows()
+    assert not off.allows(small)
 
 
 @pytest.mark.parametrize(("run_ms", "inline_max_ms", "enabled"),
@@ -93,6 +99,7 @@ def test_lone_requests_run_inline_with_the_thread_paths_answers(http_server: Ser
     try:
         with httpx.Client(base_url=http_server.url, timeout=30.0) as on_c, \
                 httpx.Client(base_url=off.url, timeout=30.0) as off_c:
+            time.sleep(COOLDOWN_S * 1.1)  # a burst of an earlier test on the shared server sends requests to threads
             before_on, before_off = _paths(on_c), _paths(off_c)
             for w in windows:
                 a = on_c.post("/predict", json=w.body, headers=AUTH)
@@ -129,3 +136,21 @@ def test_a_concurrent_burst_goes_to_the_worker_threads(http_server: ServerProces
     # Once two requests have been in flight together every later one takes the threads: at most the first
     # few of a burst (those served before the next arrived) run inline.
     assert threaded >= 8, (threaded, inline)
+
+
+def test_a_lone_large_request_goes_to_a_worker_thread(http_server: ServerProcess, served_model: ServedModel) -> None:
+    body = window_requests(served_model.data, 1)[0].body
+    small = json.dumps(body).encode()
+    large = small[:-1] + b" " * (MAX_BODY_BYTES + 1 - len(small)) + small[-1:]  # the same JSON, padded
+    with httpx.Client(base_url=http_server.url, timeout=30.0) as c:
+        headers = {**AUTH, "Content-Type": "application/json"}
+        time.sleep(COOLDOWN_S * 1.1)  # as above
+        before = _paths(c)
+        a = c.post("/predict", content=large, headers=headers)
+        mid = _paths(c)
+        b = c.post("/predict", content=small, headers=headers)
+        after = _paths(c)
+    assert a.status_code == 200 and b.status_code == 200, (a.text, b.text)
+    assert a.json()["linear"] == b.json()["linear"]
+    assert mid.get("thread", 0) - before.get("thread", 0) == 1 and mid.get("inline", 0) == before.get("inline", 0)
+    assert after.get("inline", 0) - mid.get("inline", 0) == 1, "the small one, alone, runs inline"
