@@ -2,10 +2,10 @@
 
 A ``/predict`` normally decodes in a worker thread (:meth:`service.predict.Predictor.answer_async`), so the
 event loop stays free to accept and parse other requests while frames are decoded and the model runs. For one
-robot asking at 4 Hz there is nothing else to do meanwhile, and the two thread hand-offs are what the request
-pays for: on a 2-vCPU VM each wake-up of an idle thread costs 0.2-0.3 ms, about half a millisecond per
-request for the small model (``bench/run.py http``, docs/benchmarks.md). :class:`InlineGate` lets such a
-request run inline when all of these hold:
+robot asking at 4 Hz there is nothing else to do meanwhile, and the two thread hand-offs (waking an idle worker,
+then the idle event loop) are what the request pays for: about half a millisecond per request for the small
+model on a 2-vCPU VM (``bench/run.py http``, docs/benchmarks.md). :class:`InlineGate` lets such a request run
+inline when all of these hold:
 
 - the model is fast: its warm-up batch-1 run took at most ``Settings.inline_max_ms`` (the event loop is
   blocked for that long plus the decode; 0 turns inline answering off), so a ResNet-50 never runs inline;
