@@ -11,7 +11,8 @@ inline when all of these hold:
   blocked for that long plus the decode; 0 turns inline answering off), so a ResNet-50 never runs inline;
 - the request is small: a declared ``Content-Length`` of at most :data:`MAX_BODY_BYTES` (six camera-sized JPEGs,
   base64 included; a request of six 16-megapixel frames, allowed by the input limits, decodes in a thread);
-- no other HTTP inference request is in flight, counted from each request's arrival at the route;
+- no other HTTP inference request is in flight, counted from each request's arrival at the route (its
+  headers read: a request whose body is still arriving counts);
 - none has overlapped another for :data:`COOLDOWN_S`: once traffic is concurrent, every request takes the
   thread path (decode overlapping inference, micro-batching) until it has been sequential for that long.
 
@@ -23,6 +24,8 @@ Everything here runs on the event loop thread only: no locks.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 #: Seconds without overlapping requests before lone ones run inline again.
 COOLDOWN_S = 1.0
@@ -37,6 +40,15 @@ class InlineGate:
         self.enabled = enabled
         self.in_flight = 0
         self._overlap_at = -float("inf")  # time.monotonic() of the last request that found another in flight
+
+    @contextmanager
+    def track(self) -> Iterator[None]:
+        """Counts the request in flight for the ``with`` block (the route's whole handling)."""
+        self.enter()
+        try:
+            yield
+        finally:
+            self.leave()
 
     def enter(self) -> None:
         """A request arrived at the route."""

@@ -175,24 +175,20 @@ class Predictor:
                            arrived: float | None = None, body_bytes: int | None = None) -> dict[str, Any]:
         """Awaitable: one thread hop decodes (and runs, when the batcher is idle); otherwise await the batch.
         A lone, small (``body_bytes``) request to a fast model decodes and runs on the event loop instead
-        (:mod:`service.inline`)."""
+        (:mod:`service.inline`; the caller counts the request in flight with ``self.inline.track()``)."""
         arrived = time.perf_counter() if arrived is None else arrived
-        gate = self.inline
-        gate.enter()
-        try:
+        gate = self.inline  # the route counts this request in flight (InlineGate.track)
+        inline = gate.allows(body_bytes)
+        if inline:
+            await asyncio.sleep(0)  # requests that came with this one count themselves first
             inline = gate.allows(body_bytes)
-            if inline:
-                await asyncio.sleep(0)  # requests that came with this one count themselves first
-                inline = gate.allows(body_bytes)
-            if self.metrics is not None:
-                self.metrics.predict_path.labels(path="inline" if inline else "thread").inc()
-            if inline:
-                inputs, decoding, decoded, result = self._decode_then_run_if_idle(parse)
-            else:
-                inputs, decoding, decoded, result = await anyio.to_thread.run_sync(
-                    self._decode_then_run_if_idle, parse, limiter=limiter)
-        finally:
-            gate.leave()
+        if self.metrics is not None:
+            self.metrics.predict_path.labels(path="inline" if inline else "thread").inc()
+        if inline:
+            inputs, decoding, decoded, result = self._decode_then_run_if_idle(parse)
+        else:
+            inputs, decoding, decoded, result = await anyio.to_thread.run_sync(
+                self._decode_then_run_if_idle, parse, limiter=limiter)
         if result is None:
             result = await asyncio.wrap_future(self.batcher.submit(inputs.frames, inputs.goal, inputs.velocity))
         return self._encode(inputs, result, arrived, decoding, decoded)

@@ -133,16 +133,17 @@ async def predict(request: Request, predictor: ReadyDep) -> Response:
     state = state_of(request)
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     try:
-        if ctype == "multipart/form-data":
-            parse = await _read_multipart(request, predictor, state.settings)
-        elif ctype in ("", "application/json") or ctype.endswith("+json"):
-            parse = functools.partial(predictor.decode_json, await request.body())
-        else:
-            raise ApiError(415, f"Content-Type {ctype!r} is not accepted; send application/json "
-                                "or multipart/form-data")
-        declared = request.headers.get("content-length", "")  # the middleware has refused a malformed one
-        answer = await predictor.answer_async(parse, state.decode_limiter, arrived,
-                                              int(declared) if declared.isdigit() else None)
+        with predictor.inline.track():  # in flight from here: while its body arrives, others do not run inline
+            if ctype == "multipart/form-data":
+                parse = await _read_multipart(request, predictor, state.settings)
+            elif ctype in ("", "application/json") or ctype.endswith("+json"):
+                parse = functools.partial(predictor.decode_json, await request.body())
+            else:
+                raise ApiError(415, f"Content-Type {ctype!r} is not accepted; send application/json "
+                                    "or multipart/form-data")
+            declared = request.headers.get("content-length", "")  # the middleware has refused a malformed one
+            answer = await predictor.answer_async(parse, state.decode_limiter, arrived,
+                                                  int(declared) if declared.isdigit() else None)
     except InputError as exc:
         state.metrics.input_errors.labels(field=exc.field.split("[")[0].split(".")[0]).inc()
         raise

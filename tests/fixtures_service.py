@@ -102,6 +102,45 @@ class ServerProcess:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
 
 
+def pile_up(url: str, body: bytes, n: int, headers: dict[str, str] | None = None) -> list[tuple[int, bytes]]:
+    """``n`` POST /predict requests that are in flight at the server together -> [(status, body)].
+
+    Every connection is opened and used once (``GET /healthz``: the server has accepted it, as a robot's
+    keep-alive connection; a busy server accepts new connections one per event-loop turn, and can answer a fast
+    request inline before it accepts the next), then every request written but for its body's last byte, then
+    the last bytes, then the answers read: no request can be answered before all have arrived at the route,
+    whatever the machine's load. Client threads sending one request each do not guarantee that: on a busy CI
+    machine they can send so slowly that a fast model answers each before the next arrives, and the server
+    rightly serves them one by one.
+    """
+    import http.client
+    from urllib.parse import urlsplit
+
+    u = urlsplit(url)
+    conns = [http.client.HTTPConnection(u.hostname or "127.0.0.1", u.port, timeout=60) for _ in range(n)]
+    try:
+        for c in conns:
+            c.connect()
+            c.request("GET", "/healthz")
+            c.getresponse().read()
+        hdrs = {"Content-Type": "application/json", "Content-Length": str(len(body)), **(headers or {})}
+        for c in conns:
+            c.putrequest("POST", "/predict")
+            for k, v in hdrs.items():
+                c.putheader(k, v)
+            c.endheaders(message_body=body[:-1])
+        for c in conns:
+            c.send(body[-1:])
+        out = []
+        for c in conns:
+            r = c.getresponse()
+            out.append((r.status, r.read()))
+        return out
+    finally:
+        for c in conns:
+            c.close()
+
+
 def wait_ready(url: str, timeout: float = 60.0, path: str = "/readyz", proc: subprocess.Popen[bytes] | None = None) -> None:
     """Poll ``url + path`` until it answers 200 (raises with the reason on timeout or process exit)."""
     import httpx

@@ -26,6 +26,7 @@ from tests.fixtures_service import (
     ServedModel,
     ServerProcess,
     WindowRequest,
+    pile_up,
     start_server,
     stop_server,
     wait_ready,
@@ -142,7 +143,6 @@ def test_open_inference_protocol(client: httpx.Client, windows: list[WindowReque
 def test_32_concurrent_clients_all_get_their_own_answer(http_server: ServerProcess, client: httpx.Client,
                                                         windows: list[WindowRequest]) -> None:
     reference = {i: client.post("/predict", json=w.body, headers=AUTH).json() for i, w in enumerate(windows)}
-    before = _metric(client, "vanp_batch_size_count"), _metric(client, "vanp_batch_size_sum")
     health_ms: list[float] = []
     stop = threading.Event()
 
@@ -167,23 +167,29 @@ def test_32_concurrent_clients_all_get_their_own_answer(http_server: ServerProce
             assert r.status_code == 200, r.text
             return i, r.json()
 
-    # Coalescing is a property of load: on 2 shared cores a burst can, now and then, be decoded and run one request
-    # at a time (each decode ends after the previous run), and then every request rightly runs alone. So the burst
-    # is repeated (each one fully checked) until one of them has coalesced; five bursts served one by one would
-    # mean the batcher never batches HTTP requests.
+    # Coalescing is a property of load, so it is checked on requests that surely arrive together (pile_up: all
+    # written back to back): client threads on a busy machine can send so slowly that each request is served
+    # before the next arrives, and then every one rightly runs alone (inline, service/inline.py). A pile-up can
+    # still, now and then, be decoded and run one at a time on 2 shared cores, so it is repeated (each one fully
+    # checked) until one has coalesced; five served one by one would mean the batcher never batches HTTP requests.
     prober = threading.Thread(target=probe)
     prober.start()
-    bursts: list[tuple[float, float]] = []  # (requests, batches) per burst
+    bursts: list[tuple[float, float]] = []  # (requests, batches) per pile-up
     try:
+        with concurrent.futures.ThreadPoolExecutor(32) as pool:
+            answers = list(pool.map(one, range(32)))
+        assert len(answers) == 32
+        for i, ans in answers:
+            ref = reference[i % len(windows)]
+            np.testing.assert_allclose(ans["linear"], ref["linear"], atol=1e-5)
+            np.testing.assert_allclose(ans["angular"], ref["angular"], atol=1e-5)
+        body = json.dumps(windows[0].body).encode()
+        before = _metric(client, "vanp_batch_size_count"), _metric(client, "vanp_batch_size_sum")
         for _ in range(5):
-            ready.reset()
-            with concurrent.futures.ThreadPoolExecutor(32) as pool:
-                answers = list(pool.map(one, range(32)))
-            assert len(answers) == 32
-            for i, ans in answers:
-                ref = reference[i % len(windows)]
-                np.testing.assert_allclose(ans["linear"], ref["linear"], atol=1e-5)
-                np.testing.assert_allclose(ans["angular"], ref["angular"], atol=1e-5)
+            piled = pile_up(http_server.url, body, 32, AUTH)
+            assert [status for status, _ in piled] == [200] * 32
+            for _, raw in piled:
+                np.testing.assert_allclose(json.loads(raw)["linear"], reference[0]["linear"], atol=1e-5)
             count = _metric(client, "vanp_batch_size_count") - before[0]
             total = _metric(client, "vanp_batch_size_sum") - before[1]
             before = before[0] + count, before[1] + total

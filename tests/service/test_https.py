@@ -189,15 +189,16 @@ def test_token_is_compared_in_constant_time_and_near_misses_are_refused(
 
     monkeypatch.setattr(routes.hmac, "compare_digest", spy)
 
-    class State:
-        class settings:  # noqa: N801 - stands in for the app state's settings
-            from pydantic import SecretStr
+    from types import SimpleNamespace
 
-            token = SecretStr(TOKEN)
+    from pydantic import SecretStr
 
-    asyncio.run(routes.require_token(State(), f"Bearer {TOKEN}"))
+    # Stands in for the request: require_token reads request.app.state.vanp.settings.token.
+    request = SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(vanp=SimpleNamespace(
+        settings=SimpleNamespace(token=SecretStr(TOKEN))))))
+    asyncio.run(routes.require_token(request, f"Bearer {TOKEN}"))  # type: ignore[arg-type]
     with pytest.raises(Exception, match="bearer token"):
-        asyncio.run(routes.require_token(State(), "Bearer wrong-token-000000"))
+        asyncio.run(routes.require_token(request, "Bearer wrong-token-000000"))  # type: ignore[arg-type]
     assert calls == [(TOKEN.encode(), TOKEN.encode()), (b"wrong-token-000000", TOKEN.encode())]
 
 

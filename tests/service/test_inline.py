@@ -9,10 +9,8 @@
 
 from __future__ import annotations
 
-import concurrent.futures
 import json
 import re
-import threading
 import time
 from pathlib import Path
 
@@ -24,6 +22,7 @@ from tests.fixtures_service import (
     TEST_TOKEN,
     ServedModel,
     ServerProcess,
+    pile_up,
     start_server,
     stop_server,
     window_requests,
@@ -117,24 +116,19 @@ def test_lone_requests_run_inline_with_the_thread_paths_answers(http_server: Ser
 
 
 def test_a_concurrent_burst_goes_to_the_worker_threads(http_server: ServerProcess, served_model: ServedModel) -> None:
-    body = window_requests(served_model.data, 1)[0].body
-    ready = threading.Barrier(16, timeout=60)
-
-    def one(_: int) -> int:
-        with httpx.Client(base_url=http_server.url, timeout=60.0) as c:
-            ready.wait()
-            return c.post("/predict", json=body, headers=AUTH).status_code
-
+    body = json.dumps(window_requests(served_model.data, 1)[0].body).encode()
     with httpx.Client(base_url=http_server.url, timeout=30.0) as c:
+        reference = c.post("/predict", content=body, headers={**AUTH, "Content-Type": "application/json"}).json()
         before = _paths(c)
-        with concurrent.futures.ThreadPoolExecutor(16) as pool:
-            assert list(pool.map(one, range(16))) == [200] * 16
+        answers = pile_up(http_server.url, body, 16, AUTH)
         after = _paths(c)
+    assert [status for status, _ in answers] == [200] * 16
+    assert all(json.loads(a)["linear"] == reference["linear"] for _, a in answers)
     threaded = after.get("thread", 0) - before.get("thread", 0)
     inline = after.get("inline", 0) - before.get("inline", 0)
     assert threaded + inline == 16
     # Once two requests have been in flight together every later one takes the threads: at most the first
-    # few of a burst (those served before the next arrived) run inline.
+    # of a pile-up (served before the server read the others) runs inline.
     assert threaded >= 8, (threaded, inline)
 
 
