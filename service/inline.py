@@ -3,7 +3,7 @@
 A ``/predict`` normally decodes in a worker thread (:meth:`service.predict.Predictor.answer_async`), so the
 event loop stays free to accept and parse other requests while frames are decoded and the model runs. For one
 robot asking at 4 Hz there is nothing else to do meanwhile, and the two thread hand-offs (waking an idle worker,
-then the idle event loop) are what the request pays for: about half a millisecond per request for the small
+then the idle event loop) are what the request pays for: 0.3-0.7 ms per request for the small
 model on a 2-vCPU VM (``bench/run.py http``, docs/benchmarks.md). :class:`InlineGate` lets such a request run
 inline when all of these hold:
 

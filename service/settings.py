@@ -74,7 +74,7 @@ class Settings(BaseSettings):
     workers: int = Field(default=1, ge=1, le=64)
     # Requests queued beyond this are answered 503 (back-pressure instead of unbounded latency).
     max_queue: int = Field(default=256, ge=1)
-    # A lone, small HTTP request is decoded and run on the event loop, skipping two thread hand-offs (0.5 ms on a
+    # A lone, small HTTP request is decoded and run on the event loop, skipping two thread hand-offs (0.3-0.7 ms on a
     # 2-vCPU VM, docs/benchmarks.md), when the model's warm batch-1 run took at most this many ms (service/inline.py);
     # 0 = never.
     inline_max_ms: float = Field(default=5.0, ge=0.0, le=100.0)
