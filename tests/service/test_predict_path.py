@@ -202,7 +202,10 @@ def test_zenoh_queries_batch_with_http_requests_in_one_process(served_model: Ser
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {"VANP_ZENOH": "true", "VANP_ZENOH_LISTEN": endpoint, "VANP_ZENOH_MULTICAST_SCOUTING": "false",
            "VANP_ZENOH_REQUEST_WORKERS": "1", "VANP_INTRA_OP_THREADS": "1", "VANP_BATCH_AUTOTUNE": "false",
-           "VANP_MAX_BATCH": "8", "VANP_MAX_WAIT_MS": "250", "VANP_WORKERS": "1"}
+           "VANP_MAX_BATCH": "8", "VANP_MAX_WAIT_MS": "250", "VANP_WORKERS": "1",
+           # Batching across transports is the thread path's: on a busy machine a burst's HTTP requests can arrive
+           # one by one and run inline (service/inline.py, tested in test_inline.py), never queueing with the query.
+           "VANP_INLINE_MAX_MS": "0"}
     server = start_server(served_model.artifact, tmp_path / "serve.log", env=env)
     windows = window_requests(served_model.data, 2)
     try:
