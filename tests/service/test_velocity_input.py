@@ -265,3 +265,31 @@ def test_vanp_data_request_writes_the_velocity_training_computes(tiny_artifact_d
         want = denormalize_actions(index.batch(np.array([row]), images=False)["velocity"][0], spec)  # (τP, 2)
         np.testing.assert_allclose(np.asarray(body["velocity"]), want, atol=2e-6)
         assert np.abs(want).max() > 0.05  # real motion, not the zeros of a robot at rest
+
+
+def test_a_ros2_goal_message_is_refused_by_a_velocity_model_naming_the_field(tiny_velocity_artifact: Path,
+                                                                             tiny_artifact: Path) -> None:
+    """A ``geometry_msgs`` goal carries no velocity: the live stream of a velocity model refuses it (the bridge's
+    goal reply names ``goal.velocity``); a model without the input takes the same message."""
+    import time
+
+    from service import ros2
+    from service.errors import InputError
+    from service.settings import Settings
+    from service.stream_worker import Raw, StreamWorker
+    from service.zenoh_settings import ZenohSettings
+    from service.zenoh_workers import GOAL
+
+    zs = ZenohSettings()
+    payload = ros2.encode_point_stamped(2.0, 0.5, stamp=1.0, frame_id=zs.ros2_frame_id)
+
+    def parse(artifact: Path) -> Any:
+        worker = StreamWorker(_engine(artifact), zs, Settings(), publisher=None, stats={}, mappings={})  # type: ignore[arg-type]
+        return worker.parse(Raw(GOAL, "r1", payload, time.monotonic(), time.time(), ros2=True))
+
+    with pytest.raises(InputError) as refused:
+        parse(tiny_velocity_artifact)
+    assert refused.value.field == "goal.velocity" and "velocity" in str(refused.value)
+    taken = parse(tiny_artifact)
+    assert taken.velocity is None
+    np.testing.assert_allclose(taken.goal, [np.hypot(2.0, 0.5), np.arctan2(0.5, 2.0)], rtol=1e-6)
