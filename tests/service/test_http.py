@@ -441,6 +441,16 @@ def test_vanp_data_request_writes_a_request_the_server_accepts(client: httpx.Cli
     b = client.post("/predict", headers=AUTH, **form)
     assert a.status_code == b.status_code == 200 and a.json()["linear"] == b.json()["linear"]
     assert a.json()["request_id"] == body["request_id"]
+    # The two printed curl lines, as a user pastes them (this server's URL and token put in), give the same answer.
+    curl_lines = [ln.strip() for ln in printed.splitlines() if ln.strip().startswith("curl ")]
+    assert len(curl_lines) == 2, printed
+    if shutil.which("curl"):  # the curl binary is the user's tool, not a dependency of vanp
+        for line in curl_lines:
+            line = line.replace("http://127.0.0.1:8000", str(client.base_url).rstrip("/"))
+            line = line.replace("curl -s ", f"curl -s -H 'Authorization: Bearer {TEST_TOKEN}' ", 1)
+            ran = subprocess.run(line, shell=True, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+            assert ran.returncode == 0, (line, ran.stderr)
+            assert json.loads(ran.stdout)["linear"] == a.json()["linear"], (line, ran.stdout[:500])
     # Bad arguments: one line, exit 2.
     assert data(["request", "--dataset", str(served_model.data), "--out", str(out), "--step", "100000"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
