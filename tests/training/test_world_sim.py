@@ -212,3 +212,29 @@ def test_goal_sampling_falls_back_to_any_reachable_cell() -> None:
     for _ in range(8):  # and it drives towards it
         world.step(*expert.act())
     assert world.collisions == 0
+
+
+def _min_clearance(seed: int, ticks: int, **margins: float) -> tuple[float, int, int]:
+    """Drive the expert (with ``margins``) -> (least static clearance m, collisions, goals reached)."""
+    from training.world.expert import Expert
+
+    world = World()
+    world.reset(seed)
+    expert = Expert.for_world(world, **margins)
+    least, hits = float("inf"), 0
+    for _ in range(ticks):
+        hits += world.step(*expert.act()).collisions
+        least = min(least, float(world.layout.static.sdf(world.gt_pose[:2])) - world.limits.radius)
+    return least, hits, expert.stats.goals_reached
+
+
+def test_a_cautious_expert_keeps_its_margin_and_still_reaches_its_goals() -> None:
+    """``Expert(static_margin=...)`` (bench/privileged_dagger.py --expert-margin): more room, no fewer goals."""
+    from training.world.synth import world_seed
+
+    default = [_min_clearance(world_seed(3, i), 160) for i in range(4)]
+    cautious = [_min_clearance(world_seed(3, i), 160, static_margin=0.2, ped_margin=0.2) for i in range(4)]
+    assert min(c for c, _, _ in default) < 0.08, default  # the default passes obstacles at about its 5 cm margin
+    assert min(c for c, _, _ in cautious) > 0.12, cautious  # about 0.2 m (narrower passages: the default margin)
+    assert all(h == 0 for _, h, _ in default + cautious)
+    assert sum(g for _, _, g in cautious) >= sum(g for _, _, g in default)
