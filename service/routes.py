@@ -55,7 +55,8 @@ async def get_state(request: Request) -> ServiceState:  # async: a sync dependen
 StateDep = Annotated[ServiceState, Depends(get_state)]
 
 # ready_predictor and require_token read the state from the request themselves rather than depend on StateDep:
-# FastAPI solves every sub-dependency of every request anew, so a flat tree is the cheaper one on the hot path.
+# FastAPI solves every sub-dependency of every request anew, so a flat tree is the cheaper one on the hot path
+# (the routes still take the state as StateDep).
 
 
 async def ready_predictor(request: Request) -> Predictor:
@@ -127,10 +128,9 @@ async def metrics(state: StateDep) -> Response:
 
 @router.post("/predict", tags=["inference"], dependencies=auth, response_model=PredictResponse,
              responses=error_responses(400, 401, 413, 415, 422, 503))
-async def predict(request: Request, predictor: ReadyDep) -> Response:
+async def predict(request: Request, state: StateDep, predictor: ReadyDep) -> PredictResponse:
     """Six frames (oldest first) + a polar goal -> 20 (linear m/s, angular rad/s) commands and waypoints."""
     arrived = time.perf_counter()
-    state = state_of(request)
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     try:
         with predictor.inline.track():  # in flight from here: while its body arrives, others do not run inline
@@ -147,9 +147,7 @@ async def predict(request: Request, predictor: ReadyDep) -> Response:
     except InputError as exc:
         state.metrics.input_errors.labels(field=exc.field.split("[")[0].split(".")[0]).inc()
         raise
-    # Serialized here, once, by the schema's own serializer: returned as a model, FastAPI would validate and
-    # serialize the answer a second time (``response_model`` still documents it in the OpenAPI schema).
-    return Response(PredictResponse.model_validate(answer).model_dump_json(), media_type="application/json")
+    return PredictResponse.model_validate(answer)
 
 
 async def _read_multipart(request: Request, predictor: Predictor, settings: Settings) -> Callable[[], PredictInputs]:
