@@ -2,7 +2,12 @@
 
 At warm-up the service times batch sizes 1, 2, 4, ... ``max_batch`` round-robin and caps the
 micro-batcher (:class:`service.predict.MicroBatcher`) at the most efficient one, or at 1 when batching
-does not cut the per-sample time by at least ``MIN_BATCH_GAIN`` (small models on CPU often gain nothing).
+does not cut the per-sample time by at least ``MIN_BATCH_GAIN`` (small models on CPU often gain nothing),
+or when one batch-1 run is shorter than ``MIN_BATCH_RUN_S``: then each request's own decoding and HTTP work
+(2-3 ms of Python on 2 cores) is what concurrent requests queue for, not ``session.run``, and batching only
+adds waits. The committed small model, whose ``session.run`` alone is cheaper per sample in batches, had
+0.83-1.00x the throughput of ``max_batch 1`` at concurrency 16 when batched, in every run of ``bench/run.py http``
+recorded in docs/benchmarks.md, never more.
 """
 
 from __future__ import annotations
@@ -12,6 +17,8 @@ from collections.abc import Callable
 
 #: Batching must cut the per-sample time by at least this fraction to be worth its added latency.
 MIN_BATCH_GAIN = 0.10
+#: ... and a batch-1 run must take at least this long (seconds) for batching to be considered at all.
+MIN_BATCH_RUN_S = 0.005
 
 
 def candidate_batch_sizes(max_batch: int) -> list[int]:
@@ -24,8 +31,12 @@ def candidate_batch_sizes(max_batch: int) -> list[int]:
     return sizes
 
 
-def pick_batch_size(seconds: dict[int, float], min_gain: float = MIN_BATCH_GAIN) -> int:
-    """Batch size with the lowest per-sample time, or 1 unless it beats batch 1 by ``min_gain``."""
+def pick_batch_size(seconds: dict[int, float], min_gain: float = MIN_BATCH_GAIN,
+                    min_run_s: float = MIN_BATCH_RUN_S) -> int:
+    """Batch size with the lowest per-sample time, or 1 unless it beats batch 1 by ``min_gain`` and a batch-1 run
+    takes at least ``min_run_s``."""
+    if seconds[1] < min_run_s:
+        return 1
     per_sample = {b: t / b for b, t in seconds.items()}
     best = min(per_sample, key=lambda b: (per_sample[b], b))
     if best == 1 or per_sample[best] > (1.0 - min_gain) * per_sample[1]:

@@ -113,6 +113,10 @@ def test_batch_size_choice() -> None:
     assert pick_batch_size({1: 1.0, 2: 1.95, 4: 3.8}) == 1  # a 5 % gain is not worth the latency
     # A GPU-like curve: the most efficient size wins.
     assert pick_batch_size({1: 1.0, 2: 1.1, 4: 1.3, 8: 2.8}) == 4
+    # The same curve for a model whose run takes 1 ms: per-request Python, not session.run, is the bottleneck.
+    assert pick_batch_size({1: 0.001, 2: 0.0011, 4: 0.0013, 8: 0.0028}) == 1
+    assert pick_batch_size({1: 0.001, 2: 0.0011, 4: 0.0013, 8: 0.0028}, min_run_s=0.0) == 4
+    assert pick_batch_size({1: 0.04, 2: 0.07, 4: 0.13, 8: 0.25}) == 8  # ResNet-50-like: 40 ms a run, a 22 % gain
 
 
 def test_engine_tunes_within_its_limit(engine: Engine) -> None:
