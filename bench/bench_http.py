@@ -14,7 +14,8 @@ an in-process onnxruntime session with the same thread settings:
    ``json=body`` (the project's robot-side client, its JSON encoding included). The stdlib client also
    posts, in the same rounds, to a server with ``VANP_INLINE_MAX_MS=0`` (every request decoded in a worker
    thread): the side-by-side baseline of inline answering (``service/inline.py``);
-2. concurrency 16: bursts of requests against three servers, interleaved burst by burst: the default
+2. concurrency 16: bursts of requests against three servers, interleaved burst by burst (in a new random
+   order every round): the default
    (the service's settings: max batch 8 with warm-up autotuning, 1 ms wait), batching forced to 8 (autotune off), and no
    batching (max batch 1); throughput, p50/p99, and the worst ``/healthz`` latency during the bursts
    (the event loop must never block);
@@ -307,12 +308,16 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
         n = (24 if heavy else 48) if quick else (48 if heavy else 160)
         bursts = (2 if heavy else 4) if quick else (4 if heavy else 8)
         conc: dict[str, dict[str, list[float]]] = {k: {"lat": [], "rps": [], "health": []} for k in servers}
+        # The servers' order is shuffled every round, as the latency variants are: in a fixed order the default
+        # server always went first and measured 0.83-0.95x its identically configured twin.
+        order = np.random.default_rng(0)
         for _ in range(bursts):
-            for key, server in servers.items():
+            for key in order.permutation(list(servers)):
+                server = servers[str(key)]
                 lat, wall, health = asyncio.run(_burst(server.url, body, n, 16))
-                conc[key]["lat"] += lat
-                conc[key]["rps"].append(n / wall)
-                conc[key]["health"].append(health)
+                conc[str(key)]["lat"] += lat
+                conc[str(key)]["rps"].append(n / wall)
+                conc[str(key)]["health"].append(health)
         concurrency = {
             key: {
                 "throughput_rps": median(v["rps"]),

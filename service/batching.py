@@ -5,9 +5,9 @@ micro-batcher (:class:`service.predict.MicroBatcher`) at the most efficient one,
 does not cut the per-sample time by at least ``MIN_BATCH_GAIN`` (small models on CPU often gain nothing),
 or when one batch-1 run is shorter than ``MIN_BATCH_RUN_S``: then each request's own decoding and HTTP work
 (2-3 ms of Python on 2 cores) is what concurrent requests queue for, not ``session.run``, and batching only
-adds waits. The committed small model, whose ``session.run`` alone is cheaper per sample in batches, had
-0.83-1.00x the throughput of ``max_batch 1`` at concurrency 16 when batched, in every run of ``bench/run.py http``
-recorded in docs/benchmarks.md, never more.
+adds waits. The committed small model, whose ``session.run`` alone is cheaper per sample in batches, never had
+more throughput than ``max_batch 1`` at concurrency 16 when batched (0.83-1.00x in the runs of ``bench/run.py http``
+recorded in docs/benchmarks.md).
 """
 
 from __future__ import annotations
