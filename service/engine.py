@@ -211,9 +211,7 @@ class Engine:
         for b in batch_sizes:
             if self.max_batch is not None and b > self.max_batch:
                 continue
-            frames = np.zeros((b, *c.frames_shape), np.uint8)  # (B, τP, H, W, 3)
-            goal = np.tile(np.asarray([[1.0, 0.0]], np.float32), (b, 1))  # (B, 2)
-            velocity = self._dummy_velocity(b)
+            frames, goal, velocity = self._dummy_inputs(b)
             self.predict(frames, goal, velocity)
             if self.has_streaming:
                 emb = self.encode(frames[:, 0])  # (B, E)
@@ -223,13 +221,11 @@ class Engine:
 
     def time_single(self, runs: int = 3) -> float:
         """Median milliseconds of ``runs`` warm batch-1 runs on dummy inputs (kept as :attr:`run_ms`)."""
-        frames = np.zeros((1, *self.contract.frames_shape), np.uint8)  # (1, τP, H, W, 3)
-        goal = np.asarray([[1.0, 0.0]], np.float32)  # (1, 2)
-        velocity = self._dummy_velocity(1)
+        inputs = self._dummy_inputs(1)
         ms = []
         for _ in range(runs):
             t0 = time.perf_counter()
-            self.predict(frames, goal, velocity)
+            self.predict(*inputs)
             ms.append((time.perf_counter() - t0) * 1e3)
         self.run_ms = float(np.median(ms))
         return self.run_ms
@@ -240,17 +236,16 @@ class Engine:
 
         if self.max_batch is not None:
             max_batch = min(max_batch, self.max_batch)
+        return tune_batch_size(lambda b: self.predict(*self._dummy_inputs(b)), max_batch, **timing)
+
+    def _dummy_inputs(self, batch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Warm-up and timing inputs: black frames (B, τP, H, W, 3), a goal 1 m ahead (B, 2), and for a model that
+        takes one a robot at rest (B, τP, 2), else None."""
         c = self.contract
-
-        def run(b: int) -> object:
-            frames = np.zeros((b, *c.frames_shape), np.uint8)  # (B, τP, H, W, 3)
-            return self.predict(frames, np.tile(np.asarray([[1.0, 0.0]], np.float32), (b, 1)), self._dummy_velocity(b))
-
-        return tune_batch_size(run, max_batch, **timing)
-
-    def _dummy_velocity(self, batch: int) -> np.ndarray | None:
-        """(B, τP, 2) zeros (a robot at rest) for a model that takes a velocity, else None."""
-        return np.zeros((batch, self.contract.input.n_frames, 2), np.float32) if self.contract.takes_velocity else None
+        frames = np.zeros((batch, *c.frames_shape), np.uint8)  # (B, τP, H, W, 3)
+        goal = np.tile(np.asarray([[1.0, 0.0]], np.float32), (batch, 1))  # (B, 2)
+        velocity = np.zeros((batch, c.input.n_frames, 2), np.float32) if c.takes_velocity else None  # (B, τP, 2)
+        return frames, goal, velocity
 
     # ---- inference (numpy in, numpy out) -------------------------------------------------------
 

@@ -119,7 +119,9 @@ class Predictor:
         self.engine = engine
         self.contract = engine.contract
         self.settings = settings
-        self.metrics = metrics
+        # The path counter's two children, bound once rather than looked up by label on every request.
+        self._path_counts = None if metrics is None else {
+            inline: metrics.predict_path.labels(path="inline" if inline else "thread") for inline in (True, False)}
         fast = engine.run_ms is not None and engine.run_ms <= settings.inline_max_ms
         self.inline = InlineGate(enabled=settings.inline_max_ms > 0 and fast)
         self.batcher = MicroBatcher(
@@ -182,8 +184,8 @@ class Predictor:
         if inline:
             await asyncio.sleep(0)  # requests that came with this one count themselves first
             inline = gate.allows(body_bytes)
-        if self.metrics is not None:
-            self.metrics.predict_path.labels(path="inline" if inline else "thread").inc()
+        if self._path_counts is not None:
+            self._path_counts[inline].inc()
         if inline:
             inputs, decoding, decoded, result = self._decode_then_run_if_idle(parse)
         else:

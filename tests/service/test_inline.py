@@ -148,3 +148,26 @@ def test_a_lone_large_request_goes_to_a_worker_thread(http_server: ServerProcess
     assert a.json()["linear"] == b.json()["linear"]
     assert mid.get("thread", 0) - before.get("thread", 0) == 1 and mid.get("inline", 0) == before.get("inline", 0)
     assert after.get("inline", 0) - mid.get("inline", 0) == 1, "the small one, alone, runs inline"
+
+
+def test_the_warm_up_times_the_model_and_a_fast_one_is_unbatched_and_answers_inline(engine) -> None:  # noqa: ANN001
+    """The service's own warm-up (``prepare_engine`` with the default settings, autotuning on): the committed-size
+    tiny model runs in well under 5 ms, so it gets batch 1 (``service.batching.MIN_BATCH_RUN_S``) and inline answers."""
+    from service.batching import MIN_BATCH_RUN_S
+    from service.predict import Predictor
+    from service.reload import prepare_engine
+    from service.settings import Settings
+
+    settings = Settings(intra_op_threads=1)
+    try:
+        max_batch = prepare_engine(engine, settings)
+        assert engine.run_ms is not None and engine.run_ms > 0
+        if engine.run_ms < MIN_BATCH_RUN_S * 1e3 / 2:  # clearly fast on this machine (a slow CI machine may not be)
+            assert max_batch == 1
+        predictor = Predictor(engine, settings, max_batch=max_batch)
+        try:
+            assert predictor.inline.enabled is (engine.run_ms <= settings.inline_max_ms)
+        finally:
+            predictor.close()
+    finally:
+        engine.run_ms = None

@@ -685,6 +685,34 @@ def test_privileged_dagger_bench_labels_each_tick_with_the_experts_next_commands
     assert "--contract-from" in capsys.readouterr().err
 
 
+def test_privileged_dagger_bench_labels_with_the_cautious_expert_it_is_given(tiny_policy_checkpoint: Path) -> None:
+    """``--expert-margin`` (``run_world(margins=...)``): the labels are that expert's commands, not the default's."""
+    from bench.privileged_dagger import HORIZON, TAU_P, run_world
+    from export.contract import normalize_actions
+    from training.checkpoint import load_checkpoint
+    from training.world.expert import Expert
+
+    spec = load_checkpoint(tiny_policy_checkpoint).contract_obj().actions
+    margins = {"static_margin": 0.3, "ped_margin": 0.3}
+    _, y = run_world(SEED, 40, spec, margins=margins)
+    _, y_default = run_world(SEED, 40, spec)
+
+    def commands(**kw: float) -> np.ndarray:
+        world = World()
+        world.reset(SEED)
+        expert = Expert.for_world(world, **kw)
+        cmds = []
+        for _ in range(40):
+            cmds.append(expert.act())
+            world.step(*cmds[-1])
+        return normalize_actions(np.asarray(cmds, np.float32), spec)
+
+    want = commands(**margins)
+    np.testing.assert_allclose(y[0], want[TAU_P - 1 : TAU_P - 1 + HORIZON], atol=1e-6)
+    np.testing.assert_allclose(y[-1], want[-HORIZON:], atol=1e-6)
+    assert not np.allclose(y, y_default), "the cautious expert drove this world exactly as the default one"
+
+
 def test_privileged_dagger_bench_keeps_the_best_validation_epoch_or_the_last() -> None:
     """``train(select=...)``: validation targets opposite to the training ones get worse as training fits, so
     ``val`` keeps an early epoch and ``last`` the last one (the two picks can be told apart)."""
