@@ -18,7 +18,10 @@ an in-process onnxruntime session with the same thread settings:
    order every round): the default
    (the service's settings: max batch 8 with warm-up autotuning, 1 ms wait), batching forced to 8 (autotune off), and no
    batching (max batch 1); throughput, p50/p99, and the worst ``/healthz`` latency during the bursts
-   (the event loop must never block);
+   (the event loop must never block). Each batched server's throughput and p99 against max batch 1 come with
+   a 95 % interval from a bootstrap over rounds, paired (``bench.common.paired_round_ratio``), and a verdict:
+   "not worse" when both intervals exclude a loss beyond 10 %, "worse" when one lies wholly on the losing
+   side of 1, else "inconclusive";
 3. RSS (VmRSS / VmHWM) of every server process;
 4. first, in-process: what decoding one request's frames costs (base64, six JPEG decodes through the
    service's decoder and through Pillow alone, the whole ``parse_predict_json``), for both bodies.
@@ -45,11 +48,20 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.common import interleave, median, percentile, save_result, table  # noqa: E402
+from bench.common import (  # noqa: E402
+    interleave,
+    median,
+    non_inferiority,
+    paired_round_ratio,
+    percentile,
+    save_result,
+    table,
+)
 
 TINY = ROOT / "tests" / "artifacts" / "tiny"
 CACHE = Path(os.environ.get("VANP_BENCH_CACHE", Path.home() / ".cache" / "vanp" / "bench"))
 THREADS = 2  # intra-op threads, in the server and the direct session alike (the machine has 2 cores)
+MARGIN = 0.10  # "batching never hurts", tested as non-inferiority: no loss beyond 10 % inside the 95 % interval
 
 
 def resnet50_artifact() -> Path:
@@ -306,8 +318,9 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
             latency[kind] = row
         # Concurrency 16, bursts interleaved between the two servers.
         n = (24 if heavy else 48) if quick else (48 if heavy else 160)
-        bursts = (2 if heavy else 4) if quick else (4 if heavy else 8)
-        conc: dict[str, dict[str, list[float]]] = {k: {"lat": [], "rps": [], "health": []} for k in servers}
+        # Enough rounds for the round bootstrap below to mean something (8 small / 4 ResNet-50 bursts before).
+        bursts = (3 if heavy else 4) if quick else (12 if heavy else 16)
+        conc: dict[str, dict[str, list[Any]]] = {k: {"lat": [], "rps": [], "health": []} for k in servers}
         # The servers' order is shuffled every round, as the latency variants are: in a fixed order the default
         # server always went first and measured 0.83-0.95x its identically configured twin.
         order = np.random.default_rng(0)
@@ -315,14 +328,14 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
             for key in order.permutation(list(servers)):
                 server = servers[str(key)]
                 lat, wall, health = asyncio.run(_burst(server.url, body, n, 16))
-                conc[str(key)]["lat"] += lat
+                conc[str(key)]["lat"].append(lat)  # one list per round: the bootstrap below resamples rounds
                 conc[str(key)]["rps"].append(n / wall)
                 conc[str(key)]["health"].append(health)
         concurrency = {
             key: {
                 "throughput_rps": median(v["rps"]),
-                "p50_ms": median(v["lat"]) * 1e3,
-                "p99_ms": percentile(v["lat"], 99) * 1e3,
+                "p50_ms": median([x for burst in v["lat"] for x in burst]) * 1e3,
+                "p99_ms": percentile([x for burst in v["lat"] for x in burst], 99) * 1e3,
                 "worst_healthz_ms": max(v["health"]) * 1e3,
             }
             for key, v in conc.items()
@@ -333,12 +346,24 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
             concurrency[f"{key}_throughput_ratio"] = concurrency[key]["throughput_rps"] / concurrency["single"][
                 "throughput_rps"]
             concurrency[f"{key}_p99_ratio"] = concurrency[key]["p99_ms"] / concurrency["single"]["p99_ms"]
+            # "Batching never hurts" as a paired comparison over rounds (bench.common.paired_round_ratio): the ratio
+            # of this server to max_batch 1 with a 95 % interval, and the non-inferiority verdict at a 10 % margin.
+            tput = paired_round_ratio([[r] for r in conc[key]["rps"]], [[r] for r in conc["single"]["rps"]], median)
+            p99 = paired_round_ratio(conc[key]["lat"], conc["single"]["lat"], lambda xs: percentile(xs, 99))
+            concurrency[f"{key}_throughput_ci"] = list(tput[1:])
+            concurrency[f"{key}_p99_ci"] = list(p99[1:])
+            concurrency[f"{key}_verdict"] = non_inferiority(tput, p99, MARGIN)
         rss = {key: _rss(server.proc.pid) for key, server in servers.items()}
     finally:
         for server in (*servers.values(), threaded):
             stop_server(server)
     return {"latency": latency, "concurrency16": concurrency, "rss_mib": rss, "requests_per_burst": n,
             "bursts": bursts}
+
+
+def _ci(bounds: list[float] | None) -> str:
+    """"[lo, hi]" for the table; empty for the baseline's own row."""
+    return "" if bounds is None else f"[{bounds[0]:.2f}, {bounds[1]:.2f}]"
 
 
 def run(quick: bool) -> dict[str, Any]:
@@ -377,7 +402,10 @@ def run(quick: bool) -> dict[str, Any]:
             crows.append({"model": name, "server": label, "batch in use": c[key].get("max_batch_in_use", 1),
                           "req/s": c[key]["throughput_rps"], "p50 ms": c[key]["p50_ms"], "p99 ms": c[key]["p99_ms"],
                           "req/s vs max_batch 1": c.get(f"{key}_throughput_ratio", 1.0),
+                          "95 % CI": _ci(c.get(f"{key}_throughput_ci")),
                           "p99 vs max_batch 1": c.get(f"{key}_p99_ratio", 1.0),
+                          "95 % CI ": _ci(c.get(f"{key}_p99_ci")),
+                          f"verdict (margin {MARGIN:.0%})": c.get(f"{key}_verdict", ""),
                           "worst /healthz ms": c[key]["worst_healthz_ms"]})
     result["matmul_gflops_end"] = matmul_gflops()
     refs = []

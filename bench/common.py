@@ -77,6 +77,46 @@ def percentile(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs), q))
 
 
+def paired_round_ratio(
+    a: list[list[float]], b: list[list[float]], stat: Callable[[list[float]], float], *, n_boot: int = 2000,
+    level: float = 0.95, seed: int = 0,
+) -> tuple[float, float, float]:
+    """stat(A) / stat(B) with a bootstrap interval that resamples *rounds*, paired between A and B.
+
+    ``a[r]`` / ``b[r]`` are what round r measured of each variant (e.g. the latencies of one burst). A draw picks
+    rounds with replacement, the same for both, pools their values and takes the ratio of ``stat``: rounds, not
+    single requests, are the unit, because the machine's speed drifts from round to round and both variants met
+    the same drift within one. Returns (ratio on all rounds, lower, upper) at ``level``.
+    """
+    if len(a) != len(b) or not a:
+        raise ValueError(f"need the same number (>= 1) of rounds for both, got {len(a)} and {len(b)}")
+
+    def ratio(idx: np.ndarray) -> float:
+        return stat([x for i in idx for x in a[i]]) / stat([x for i in idx for x in b[i]])
+
+    rng = np.random.default_rng(seed)
+    n = len(a)
+    draws = np.sort([ratio(rng.integers(0, n, n)) for _ in range(n_boot)])
+    tail = (1.0 - level) / 2.0
+    lo, hi = np.quantile(draws, [tail, 1.0 - tail])
+    return ratio(np.arange(n)), float(lo), float(hi)
+
+
+def non_inferiority(throughput: tuple[float, float, float], p99: tuple[float, float, float],
+                    margin: float = 0.10) -> str:
+    """Verdict on "B does not hurt against A" from (ratio, lower, upper) of throughput and p99 (B / A).
+
+    ``worse``: an interval lies wholly on the wrong side of 1 (lower throughput or higher p99, beyond noise);
+    ``not worse``: both intervals exclude a loss larger than ``margin`` (throughput lower bound >= 1 - margin,
+    p99 upper bound <= 1 + margin); otherwise ``inconclusive`` (the rounds cannot tell).
+    """
+    if throughput[2] < 1.0 or p99[1] > 1.0:
+        return "worse"
+    if throughput[1] >= 1.0 - margin and p99[2] <= 1.0 + margin:
+        return "not worse"
+    return "inconclusive"
+
+
 def table(rows: list[dict[str, Any]], columns: list[str]) -> str:
     """A markdown table from dict rows."""
     def fmt(v: Any) -> str:

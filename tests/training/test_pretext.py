@@ -16,7 +16,7 @@ from training.errors import ConfigError
 from training.pretext.augment import Augmenter, mirror_sample, to_device_inputs
 from training.pretext.config import AugmentConfig, LossConfig, PretextConfig
 from training.pretext.loop import build_run, lr_at, train_step
-from training.pretext.loss import vanp_loss, vicreg
+from training.pretext.loss import mean_correlation, vanp_loss, vicreg
 
 TINY = Path(__file__).resolve().parents[2] / "training" / "configs" / "pretext-tiny.yaml"
 
@@ -81,6 +81,23 @@ def test_vanp_loss_weighting_and_lambda_extremes() -> None:
     assert not any(k.startswith("action/") for k in only_goal)
     with pytest.raises(ValueError, match="action"):
         vanp_loss(ti, tg, None, LossConfig(lam=0.5))
+
+
+def test_mean_correlation_and_where_vicreg_balances() -> None:
+    # Two unit-variance embeddings with per-dimension correlation rho, scaled together by s: the correlation monitor
+    # reads rho at any scale, and the VICReg loss over s is lowest at 1 / (2 (1 - rho)) (docs/training.md, "Why the
+    # std stays below 1"), which is why a weakly predictive pretext sits at a std near 0.5.
+    rng = np.random.default_rng(5)
+    x, y = rng.standard_normal((2, 8192, 8))
+    for rho in (0.0, 0.2, 0.4):
+        z1 = torch.from_numpy(x).float()
+        z2 = torch.from_numpy(rho * x + np.sqrt(1 - rho**2) * y).float()
+        assert mean_correlation(3.0 * z1, 0.5 * z2).item() == pytest.approx(rho, abs=0.03)
+        scales = np.arange(0.2, 1.3, 0.01)
+        losses = [vicreg(s * z1, s * z2, LossConfig())["loss"].item() for s in scales]
+        assert scales[int(np.argmin(losses))] == pytest.approx(1 / (2 * (1 - rho)), abs=0.03)
+    out = vanp_loss(z1, z2, z2, LossConfig(lam=0.5))
+    assert out["corr/goal"].item() == pytest.approx(out["corr/action"].item())
 
 
 @pytest.mark.parametrize("lam,branches", [(0.0, {"image", "action"}), (1.0, {"image", "goal"})])

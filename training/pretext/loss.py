@@ -82,12 +82,28 @@ def objective(z1: torch.Tensor, z2: torch.Tensor, cfg: LossConfig) -> dict[str, 
     return barlow_twins(z1, z2, cfg) if cfg.objective == "barlowtwins" else vicreg(z1, z2, cfg)
 
 
+def mean_correlation(z1: torch.Tensor, z2: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """Mean over dimensions of the Pearson correlation between z1_j and z2_j across the batch ((B, d) each).
+
+    What the history embedding has learned to predict of its target, free of scale: 0 for unrelated embeddings,
+    1 for equal ones. It also fixes where VICReg's invariance and variance terms balance: with both embeddings at
+    std s < γ = 1 per dimension and correlation ρ, s's part of the loss is μ1 · 2 s² (1 − ρ) + μ2 · 2 (1 − s),
+    lowest at s = μ2 / (2 μ1 (1 − ρ)): with μ1 = μ2 (25, 25), s = 1 / (2 (1 − ρ)), below 1 unless ρ ≥ 0.5
+    (docs/training.md, "Why the std stays below 1").
+    """
+    a = z1.detach().float() - z1.detach().float().mean(dim=0)
+    b = z2.detach().float() - z2.detach().float().mean(dim=0)
+    return ((a * b).sum(dim=0) / (a.norm(dim=0) * b.norm(dim=0) + eps)).mean()
+
+
 def vanp_loss(
     z_image: torch.Tensor, z_goal: torch.Tensor | None, z_action: torch.Tensor | None, cfg: LossConfig
 ) -> dict[str, torch.Tensor]:
-    """λ·J(Z^i, Z^g) + (1−λ)·J(Z^i, Z^a) -> {"loss", "goal/*", "action/*", "std/<branch>"} (J: ``loss.objective``).
+    """λ·J(Z^i, Z^g) + (1−λ)·J(Z^i, Z^a) -> {"loss", "goal/*", "action/*", "std/<branch>", "corr/<target>"}
+    (J: ``loss.objective``).
 
     ``std/*`` is the mean per-dimension standard deviation of each (projected) embedding: ~0 = collapse.
+    ``corr/goal`` and ``corr/action`` are :func:`mean_correlation` of Z^i with that target.
     """
     out: dict[str, torch.Tensor] = {}
     total = z_image.new_zeros((), dtype=torch.float32)
@@ -103,6 +119,7 @@ def vanp_loss(
         total = total + weight * terms["loss"]
         out.update({f"{name}/{k}": v for k, v in terms.items()})
         out[f"std/{name}"] = z.detach().float().std(dim=0).mean()
+        out[f"corr/{name}"] = mean_correlation(z_image, z)
     out["loss"] = total
     return out
 
