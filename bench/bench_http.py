@@ -316,10 +316,11 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
             row["stdlib"]["threaded_http_p50_ms"] = t50 * 1e3  # VANP_INLINE_MAX_MS=0, same rounds
             row["stdlib"]["threaded_overhead_p50_ms"] = (t50 - d50) * 1e3
             latency[kind] = row
-        # Concurrency 16, bursts interleaved between the two servers.
+        # Concurrency 16, bursts interleaved between the three servers.
         n = (24 if heavy else 48) if quick else (48 if heavy else 160)
         # Enough rounds for the round bootstrap below to mean something (8 small / 4 ResNet-50 bursts before).
         bursts = (3 if heavy else 4) if quick else (12 if heavy else 16)
+        bursts = int(os.environ.get("VANP_BENCH_HTTP_BURSTS", bursts))  # more rounds narrow the intervals
         conc: dict[str, dict[str, list[Any]]] = {k: {"lat": [], "rps": [], "health": []} for k in servers}
         # The servers' order is shuffled every round, as the latency variants are: in a fixed order the default
         # server always went first and measured 0.83-0.95x its identically configured twin.
