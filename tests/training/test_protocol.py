@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import pytest
@@ -10,7 +11,15 @@ from tests.synthetic import make_dataset
 from training.cli import evaluate as eval_cli
 from training.errors import UserError
 from training.evaluation.cells import Cell, CellRunner
-from training.evaluation.protocol import ARMS, EXECUTORS, QUICK, claim_cells, resplit, run_claim
+from training.evaluation.protocol import (
+    ARMS,
+    EXECUTORS,
+    QUICK,
+    claim_cells,
+    claim_markdown,
+    resplit,
+    run_claim,
+)
 
 
 def test_finished_cells_never_rerun_and_interrupted_ones_resume(tmp_path: Path) -> None:
@@ -63,7 +72,18 @@ def test_quick_claim_end_to_end_and_rerun_reads_back(tmp_path: Path) -> None:
     r = rep["reductions"]["5s/random-frozen"]
     assert r["lower"] <= r["point"] <= r["upper"]
     assert isinstance(rep["verdict"]["holds"], bool) and len(rep["verdict"]["checks"]) == 2
-    assert (tmp_path / "claim.md").read_text().startswith("Seeds scored: [0]")
+    md = (tmp_path / "claim.md").read_text()
+    assert md.startswith("Seeds scored: [0]")
+    # The pretext monitors, first -> last validation, with the correlations a run of this code logs; a report of a
+    # run from before them shows "–" in their columns instead of failing.
+    row = next(line for line in md.splitlines() if line.startswith("| 0 |") and "→" in line)
+    assert row.count("→") == 5 and "–" not in row
+    old = copy.deepcopy(rep)
+    for end in ("first", "last"):
+        for key in ("val/corr/goal", "val/corr/action"):
+            old["per_seed"]["0"][f"pretext_val_{end}"].pop(key)
+    old_row = next(line for line in claim_markdown(old).splitlines() if line.startswith("| 0 |") and "→" in line)
+    assert old_row.count("→") == 3 and old_row.count("–") == 2
     assert rep["per_seed"]["0"]["pretext_stop"]["reason"].startswith(("step_budget", "val_std", "plateau"))
     # Second call: every cell is finished, nothing runs again; a removed score is the only rerun.
     again = run_claim(tmp_path, QUICK, executors=ex)

@@ -358,4 +358,16 @@ def claim_markdown(rep: dict[str, Any]) -> str:
     lines += ["", "| seed | pretext stop | pretext steps | seed wall time (s, without the shared world cells) |", "|---|---|--:|--:|"]
     for k, s in rep["per_seed"].items():
         lines.append(f"| {k} | {s['pretext_stop']['reason']} | {s['pretext_stop']['step']} | {s['seed_wall_s']:.0f} |")
+    # What each pretext learned, validation before -> at the stop (docs/training.md, "Why the std stays below 1"):
+    # the correlations read what the history embedding predicts of each target; older runs lack them ("-").
+    monitors = {"std/image": "std", "corr/goal": "corr goal", "corr/action": "corr action",
+                "frames/erank": "frame erank", "repr/erank": "history erank"}  # fmt: skip
+    lines += ["", "| seed | " + " | ".join(f"{m} (val, first → last)" for m in monitors.values()) + " |",
+              "|---|" + "---|" * len(monitors)]  # fmt: skip
+    for k, s in rep["per_seed"].items():
+        cells = []
+        for key in monitors:
+            first, last = (s.get(f"pretext_val_{end}", {}).get(f"val/{key}") for end in ("first", "last"))
+            cells.append("–" if first is None or last is None else f"{first:.3g} → {last:.3g}")
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
