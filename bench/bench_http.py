@@ -363,7 +363,7 @@ def bench_model(name: str, artifact: Path, quick: bool) -> dict[str, Any]:
 
 
 def _ci(bounds: list[float] | None) -> str:
-    """"[lo, hi]" for the table; empty for the baseline's own row."""
+    """The interval as "[lo, hi]" for the table; empty for the baseline's own row."""
     return "" if bounds is None else f"[{bounds[0]:.2f}, {bounds[1]:.2f}]"
 
 
@@ -403,9 +403,9 @@ def run(quick: bool) -> dict[str, Any]:
             crows.append({"model": name, "server": label, "batch in use": c[key].get("max_batch_in_use", 1),
                           "req/s": c[key]["throughput_rps"], "p50 ms": c[key]["p50_ms"], "p99 ms": c[key]["p99_ms"],
                           "req/s vs max_batch 1": c.get(f"{key}_throughput_ratio", 1.0),
-                          "95 % CI": _ci(c.get(f"{key}_throughput_ci")),
+                          "req/s 95 % CI": _ci(c.get(f"{key}_throughput_ci")),
                           "p99 vs max_batch 1": c.get(f"{key}_p99_ratio", 1.0),
-                          "95 % CI ": _ci(c.get(f"{key}_p99_ci")),
+                          "p99 95 % CI": _ci(c.get(f"{key}_p99_ci")),
                           f"verdict (margin {MARGIN:.0%})": c.get(f"{key}_verdict", ""),
                           "worst /healthz ms": c[key]["worst_healthz_ms"]})
     result["matmul_gflops_end"] = matmul_gflops()
